@@ -1,0 +1,29 @@
+# Two commands for a newcomer: `make demo` and `make test`. Both install first.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: install demo test bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml requirements.lock
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -r requirements.lock
+	$(BIN)/python -m pip install --quiet --no-deps -e .
+	$(BIN)/python -m ipykernel install --user --name lcd_jax --display-name "lcd_jax (.venv)" >/dev/null
+	touch $(STAMP)
+
+demo: install
+	$(BIN)/lcd demo --workdir runs/demo
+
+test: install
+	$(BIN)/python -m pytest -q tests
+
+bench: install
+	$(BIN)/lcd bench --json runs/bench.json
+
+clean:
+	rm -rf runs .pytest_cache

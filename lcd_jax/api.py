@@ -1,0 +1,111 @@
+"""The public functional API.
+
+Pure and un-jitted, so callers can `jit`, `vmap` or `grad` through them:
+
+    z = lcd_jax.encode(module, variables, images_BxHxW)   # (B, D) descriptors
+    S = lcd_jax.compare(module, variables, za, zb)        # (Na, Nb) similarity, higher = closer
+
+Jitted conveniences: `encode_jit`, `compare_jit`, and `load(workdir)`, which
+returns a `Model` with batched numpy helpers (`describe`, `features`, `similarity`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lcd_jax import checkpoint
+from lcd_jax.config_utils import from_json
+from lcd_jax.data import images as image_io
+from lcd_jax.errors import LcdError, require
+from lcd_jax.train.autoencoder import to_model_input
+
+
+def encode(module, variables, images_BxHxW: jax.Array) -> jax.Array:
+  """Images (uint8, or float in [0, 1]; (B, H, W) or (B, H, W, 1)) -> descriptors (B, D).
+
+  For the autoencoder: the LCA code, flattened and L2-normalised."""
+  return module.apply(variables, to_model_input(images_BxHxW), method="describe")
+
+
+def features(module, variables, images_BxHxW: jax.Array) -> dict:
+  """{"low": (B, D) descriptor, "high": (B, F) pre-bottleneck feature}, both L2-normalised."""
+  return module.apply(variables, to_model_input(images_BxHxW), method="features")
+
+
+def compare(module, variables, za_NxD: jax.Array, zb_MxD: jax.Array) -> jax.Array:
+  """Similarity of every descriptor in `za` to every one in `zb`: (N, M)."""
+  return module.apply(variables, za_NxD, zb_MxD, method="compare")
+
+
+encode_jit = jax.jit(encode, static_argnums=0)
+features_jit = jax.jit(features, static_argnums=0)
+compare_jit = jax.jit(compare, static_argnums=0)
+
+
+def _batched(fn, images: np.ndarray, batch_size: int):
+  """Runs fn over fixed-size batches (the last one padded) so it compiles once."""
+  n = len(images)
+  require(n > 0, "no images to encode (empty sequence)")
+  outs = []
+  for start in range(0, n, batch_size):
+    chunk = images[start:start + batch_size]
+    pad = batch_size - len(chunk) if n > batch_size else 0
+    if pad:
+      chunk = np.concatenate([chunk, np.zeros((pad,) + chunk.shape[1:], chunk.dtype)])
+    out = jax.device_get(fn(chunk))
+    outs.append(jax.tree.map(lambda a: a[:len(a) - pad] if pad else a, out))
+  return jax.tree.map(lambda *a: np.concatenate(a), *outs)
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+  """A trained model: config, Linen module and variables, with numpy helpers."""
+  config: object
+  module: object
+  variables: dict
+
+  @property
+  def input_size(self) -> tuple[int, int]:
+    return tuple(int(v) for v in self.config.model.input_size)
+
+  def _prepare(self, images) -> np.ndarray:
+    images = np.asarray(images)
+    if images.ndim == 2:
+      images = images[None]
+    require(images.ndim == 3, f"images must be (N, H, W) grey, got shape {images.shape}")
+    return image_io.resize(images, self.input_size)
+
+  def describe(self, images, batch_size: int = 256) -> np.ndarray:
+    return _batched(lambda x: encode_jit(self.module, self.variables, x), self._prepare(images), batch_size)
+
+  def features(self, images, batch_size: int = 256) -> dict:
+    return _batched(lambda x: features_jit(self.module, self.variables, x), self._prepare(images), batch_size)
+
+  def similarity(self, za, zb, block: int = 2048) -> np.ndarray:
+    """(Na, Nb) similarity, computed in blocks of `block` rows."""
+    za, zb = np.asarray(za, np.float32), np.asarray(zb, np.float32)
+    return np.concatenate([np.asarray(compare_jit(self.module, self.variables, za[i:i + block], zb))
+                           for i in range(0, len(za), block)]) if len(za) else np.zeros((0, len(zb)), np.float32)
+
+
+def load(workdir: str, step: int | None = None) -> Model:
+  """Config and parameters of the latest (or given) checkpoint in `workdir`."""
+  from lcd_jax.train import loop, tasks
+  path = os.path.join(workdir, "config.json")
+  require(os.path.isfile(path), f"{workdir}: no config.json here; pass the --workdir of a `lcd train` run")
+  try:
+    with open(path) as f:
+      config = from_json(f.read())
+  except (json.JSONDecodeError, ValueError) as e:
+    raise LcdError(f"{path}: unreadable config ({e}); retrain or restore the file") from None
+  require(checkpoint.latest_step(workdir) is not None,
+          f"{workdir}: no finished checkpoint yet; train (or resume) with `lcd train --workdir {workdir}`")
+  state = checkpoint.restore_params(workdir, loop.abstract_state(config), step)
+  module = tasks.get(config.task).build_model(config)
+  return Model(config=config, module=module, variables={"params": jax.device_get(state.params)})

@@ -1,0 +1,61 @@
+"""The one module that talks to orbax (its API churns; keep it here).
+
+A workdir holds `checkpoints/<step>/`; orbax writes each step to a temporary
+directory and renames it when complete, so a crash mid-save leaves the previous
+checkpoint intact.
+"""
+
+from __future__ import annotations
+
+import os
+
+import orbax.checkpoint as ocp
+
+from lcd_jax.errors import LcdError
+
+
+def _directory(workdir: str) -> str:
+  return os.path.join(os.path.abspath(workdir), "checkpoints")
+
+
+def manager(workdir: str, max_to_keep: int = 2) -> ocp.CheckpointManager:
+  options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+                                         enable_async_checkpointing=False)
+  return ocp.CheckpointManager(_directory(workdir), options=options)
+
+
+def save(mngr: ocp.CheckpointManager, step: int, state) -> None:
+  mngr.save(int(step), args=ocp.args.StandardSave(state), force=True)
+  mngr.wait_until_finished()
+
+
+def latest_step(workdir: str) -> int | None:
+  """Latest finished step in `workdir`, or None. Orbax names finished steps by
+  their number; unfinished ones carry a temporary suffix and are ignored."""
+  directory = _directory(workdir)
+  if not os.path.isdir(directory):
+    return None
+  steps = [int(n) for n in os.listdir(directory) if n.isdigit()]
+  return max(steps) if steps else None
+
+
+def restore(mngr: ocp.CheckpointManager, abstract_state, step: int | None = None):
+  """Restores `step` (default: latest) into the structure of `abstract_state`
+  (from `jax.eval_shape`). Raises LcdError naming the directory when the
+  checkpoint is missing or does not fit the config."""
+  step = mngr.latest_step() if step is None else step
+  where = os.path.join(str(mngr.directory), str(step))
+  if step is None:
+    raise LcdError(f"{mngr.directory}: no checkpoint; train first with `lcd train --workdir ...`")
+  try:
+    return mngr.restore(step, args=ocp.args.StandardRestore(abstract_state))
+  except Exception as e:  # orbax raises many types for corrupt / mismatched data
+    msg = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
+    raise LcdError(f"{where}: checkpoint is corrupt or does not match config.json ({msg}); "
+                   "delete this step directory to fall back to an earlier one, or retrain") from None
+
+
+def restore_params(workdir: str, abstract_state, step: int | None = None):
+  with manager(workdir) as mngr:
+    return restore(mngr, abstract_state, step)
+

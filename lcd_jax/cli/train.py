@@ -1,0 +1,26 @@
+"""lcd train --config configs/X.py --workdir DIR [--config.field=value ...] [--stop-at-step N]"""
+
+from __future__ import annotations
+
+import json
+
+from lcd_jax.config_utils import load_config
+
+ACCEPTS_OVERRIDES = True
+
+
+def add_arguments(p):
+  p.add_argument("--config", required=True, help="a configs/*.py file with get_config()")
+  p.add_argument("--workdir", required=True, help="where config.json, metrics.jsonl and checkpoints go; "
+                                                   "rerunning the same command resumes")
+  p.add_argument("--stop-at-step", type=int, default=None,
+                 help="stop (checkpointed) after this step, e.g. to fit a job time limit; rerun to continue")
+  p.epilog = "Any --config.FIELD=VALUE overrides a config field, e.g. --config.num_steps=200."
+
+
+def run(args) -> int:
+  from lcd_jax.train.loop import train_and_evaluate
+  config = load_config(args.config, args.overrides)
+  result = train_and_evaluate(config, args.workdir, stop_at_step=args.stop_at_step)
+  print(json.dumps(result.summary, indent=2))
+  return 0

@@ -1,0 +1,132 @@
+"""Seed 002's deconvolution-net autoencoder with switch unpooling and an LCA bottleneck.
+
+Default (seed 002 layer table, C x H x W):
+  input 1x96x336 -> Conv-1 2 -> Conv-2 3 -> Pool-1 3x48x168 -> Conv-3 5 -> Conv-4 8
+  -> Pool-2 8x24x84 -> Conv-5 5 -> Pool-3 5x12x42 -> LCA-enc 5x40 -> LCA-dec 5x12x42
+  -> Unpool-1 5x24x84 -> Deconv-1 8 -> Unpool-2 8x48x168 -> Deconv-2 5 -> Deconv-3 3
+  -> Unpool-3 3x96x336 -> Deconv-4 2 -> Deconv-5 1x96x336.
+
+`stages` lists the conv widths of each encoder stage (each stage ends in a
+pool); the decoder mirrors it exactly (unpool, then transposed convs back to
+each conv's input width). LCA = a fully connected map per channel from its
+h x w plane to `lca_dim` values (and back in the decoder).
+Arrays are NHWC; the table's C x H x W is (H, W, C) here.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from lcd_jax.models.switch_pool import max_pool_with_switches, unpool
+
+
+def l2_normalize(x: jax.Array, axis: int = -1, eps: float = 1e-8) -> jax.Array:
+  return x / jnp.sqrt(jnp.sum(x * x, axis=axis, keepdims=True) + eps)
+
+
+class ChannelwiseDense(nn.Module):
+  """Per-channel fully connected map: (B, P, C) -> (B, C, K), one P x K matrix per channel."""
+  features: int
+
+  @nn.compact
+  def __call__(self, x_BxPxC: jax.Array) -> jax.Array:
+    _, p, c = x_BxPxC.shape
+    kernel = self.param("kernel", nn.initializers.lecun_normal(in_axis=1, out_axis=2, batch_axis=(0,)),
+                        (c, p, self.features))
+    bias = self.param("bias", nn.initializers.zeros, (c, self.features))
+    return jnp.einsum("bpc,cpk->bck", x_BxPxC, kernel) + bias
+
+
+class Encoder(nn.Module):
+  """Conv stages with switch pooling, then the LCA encoder. Returns (code_BxCxK, intermediates)."""
+  stages: Sequence[Sequence[int]] = ((2, 3), (5, 8), (5,))
+  lca_dim: int = 40
+
+  @nn.compact
+  def __call__(self, x_BxHxWx1: jax.Array):
+    inter = {}
+    switches = []
+    x = x_BxHxWx1
+    n = 0
+    for s, widths in enumerate(self.stages):
+      for width in widths:
+        n += 1
+        x = nn.relu(nn.Conv(width, (3, 3), padding=1, name=f"conv{n}")(x))
+        inter[f"conv{n}"] = x
+      x, sw = max_pool_with_switches(x)
+      switches.append(sw)
+      inter[f"pool{s + 1}"] = x
+    inter["pre_lca"] = x  # the high-dimensional feature of the two-tier database
+    b, h, w, c = x.shape
+    code = ChannelwiseDense(self.lca_dim, name="lca_enc")(x.reshape(b, h * w, c))
+    inter["code"] = code
+    inter["switches"] = tuple(switches)
+    return code, inter
+
+
+class Decoder(nn.Module):
+  """LCA decoder, then unpool + transposed convs mirroring the encoder."""
+  stages: Sequence[Sequence[int]] = ((2, 3), (5, 8), (5,))
+  plane_hw: tuple[int, int] = (12, 42)
+  out_channels: int = 1
+
+  @nn.compact
+  def __call__(self, code_BxCxK: jax.Array, switches: Sequence[jax.Array]):
+    inter = {}
+    b, c, _ = code_BxCxK.shape
+    h, w = self.plane_hw
+    x = nn.relu(ChannelwiseDense(h * w, name="lca_dec")(code_BxCxK.transpose(0, 2, 1)))  # (B, C, h*w)
+    x = x.transpose(0, 2, 1).reshape(b, h, w, c)
+    inter["lca_dec"] = x
+    in_widths = [self.out_channels] + [wd for stage in self.stages for wd in stage][:-1]
+    # in_widths[k] is the input width of encoder conv k (0-based): the target of its mirror.
+    conv_index = sum(len(s) for s in self.stages)
+    n_deconv = 0
+    for s in reversed(range(len(self.stages))):
+      x = unpool(x, switches[s])
+      inter[f"unpool{len(self.stages) - s}"] = x
+      for _ in self.stages[s]:
+        conv_index -= 1
+        n_deconv += 1
+        x = nn.ConvTranspose(in_widths[conv_index], (3, 3), padding="SAME", name=f"deconv{n_deconv}")(x)
+        if conv_index > 0:
+          x = nn.relu(x)
+        inter[f"deconv{n_deconv}"] = x
+    return x, inter
+
+
+class DeconvNetAE(nn.Module):
+  """The autoencoder. `__call__` returns (reconstruction_BxHxWx1 in [0, 1], intermediates)."""
+  input_size: tuple[int, int] = (96, 336)
+  stages: Sequence[Sequence[int]] = ((2, 3), (5, 8), (5,))
+  lca_dim: int = 40
+
+  def setup(self):
+    factor = 2 ** len(self.stages)
+    h, w = self.input_size
+    if h % factor or w % factor:
+      raise ValueError(f"input size {h}x{w} must be divisible by {factor} ({len(self.stages)} pooling layers)")
+    self.encoder = Encoder(self.stages, self.lca_dim)
+    self.decoder = Decoder(self.stages, (h // factor, w // factor), 1)
+
+  def __call__(self, x_BxHxWx1: jax.Array):
+    code, enc = self.encoder(x_BxHxWx1)
+    logits, dec = self.decoder(code, enc["switches"])
+    return nn.sigmoid(logits), {**enc, **dec, "reconstruction": nn.sigmoid(logits)}
+
+  def features(self, x_BxHxWx1: jax.Array) -> dict:
+    """{"low": L2-normalised LCA code (B, C*K), "high": L2-normalised pre-LCA maps (B, h*w*C)}."""
+    code, enc = self.encoder(x_BxHxWx1)
+    b = code.shape[0]
+    return {"low": l2_normalize(code.reshape(b, -1)), "high": l2_normalize(enc["pre_lca"].reshape(b, -1))}
+
+  def describe(self, x_BxHxWx1: jax.Array) -> jax.Array:
+    return self.features(x_BxHxWx1)["low"]
+
+  def compare(self, za_NxD: jax.Array, zb_MxD: jax.Array) -> jax.Array:
+    """Cosine similarity of L2-normalised descriptors."""
+    return za_NxD @ zb_MxD.T

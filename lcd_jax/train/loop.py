@@ -1,0 +1,157 @@
+"""`train_and_evaluate(config, workdir)`: the one training loop behind `lcd train`,
+the sweep runner, the demo, notebooks and tests.
+
+A task (``lcd_jax.train.tasks``) supplies the model, data, loss and the
+end-of-run pictures; the loop supplies optimiser, jitted step, data-parallel
+sharding (a `Mesh` over all devices; the same code on one device), metrics,
+checkpoints and exact resume.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec as P
+from tqdm import tqdm
+
+from lcd_jax import checkpoint
+from lcd_jax.config_utils import placeholder_free
+from lcd_jax.errors import LcdError, require
+from lcd_jax.io_utils import atomic_write_json, atomic_write_text
+from lcd_jax.train import tasks
+from lcd_jax.train.state import TrainState, learning_rate_schedule, make_optimizer
+from lcd_jax.train.step import jit_train_step
+
+
+@dataclasses.dataclass
+class TrainResult:
+  workdir: str
+  params: dict
+  summary: dict
+
+
+def data_mesh() -> jax.sharding.Mesh:
+  # Auto axes: XLA propagates the batch sharding; the model code stays sharding-agnostic.
+  return jax.make_mesh((jax.device_count(),), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
+
+
+def create_state(task, module, config, rng) -> TrainState:
+  params = task.init_params(module, rng, config)
+  return TrainState.create(apply_fn=module.apply, params=params, tx=make_optimizer(config))
+
+
+def abstract_state(config) -> TrainState:
+  """Shapes of the train state of `config`, for restoring checkpoints."""
+  task = tasks.get(config.task)
+  module = task.build_model(config)
+  return jax.eval_shape(lambda: create_state(task, module, config, jax.random.key(0)))
+
+
+def _check_config(workdir: str, config) -> None:
+  path = os.path.join(workdir, "config.json")
+  current = placeholder_free(config)
+  if os.path.exists(path):
+    with open(path) as f:
+      try:
+        previous = json.load(f)
+      except json.JSONDecodeError:
+        previous = None
+    if previous is not None and previous != current:
+      changed = sorted(k for k in set(previous) | set(current) if previous.get(k) != current.get(k))
+      raise LcdError(f"{path}: this workdir holds a run with a different config (fields {', '.join(changed)}); "
+                     "use a new --workdir, or repeat the original overrides to resume")
+  atomic_write_json(path, current)
+
+
+def _rewind_metrics(path: str, step: int) -> None:
+  """Drops metric lines past `step` (written after the checkpoint we resume from)."""
+  if not os.path.exists(path):
+    return
+  with open(path) as f:
+    lines = [ln for ln in f if ln.strip() and json.loads(ln)["step"] <= step]
+  atomic_write_text(path, "".join(lines))
+
+
+def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
+                       progress: bool = True) -> TrainResult:
+  """Trains `config` in `workdir`, resuming from its latest checkpoint.
+
+  stop_at_step: stop (checkpointed, as if interrupted) after this step; the
+  same call without it later finishes the run with identical parameters.
+  """
+  os.makedirs(workdir, exist_ok=True)
+  _check_config(workdir, config)
+  task = tasks.get(config.task)
+  data = task.prepare(config)
+  module = task.build_model(config)
+  require(config.batch_size % jax.device_count() == 0,
+          f"--config.batch_size={config.batch_size} must be divisible by the {jax.device_count()} devices")
+  mesh = data_mesh()
+  replicated, batch_sharding = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+
+  rng = jax.random.key(int(config.seed))
+  init_rng, step_rng = jax.random.split(rng)
+  mngr = checkpoint.manager(workdir, max_to_keep=int(config.max_to_keep))
+  start = mngr.latest_step()
+  if start is None:
+    state = create_state(task, module, config, init_rng)
+    state = state.replace(params=task.warm_start(state.params, config))
+    start = 0
+  else:
+    state = checkpoint.restore(mngr, jax.eval_shape(lambda: create_state(task, module, config, init_rng)), start)
+  state = jax.device_put(state, replicated)
+  metrics_path = os.path.join(workdir, "metrics.jsonl")
+  _rewind_metrics(metrics_path, start)
+
+  step_fn = jit_train_step(task.loss_fn(module, config))
+  schedule = learning_rate_schedule(config)
+  end = int(config.num_steps) if stop_at_step is None else min(int(config.num_steps), int(stop_at_step))
+  bar = tqdm(total=int(config.num_steps), initial=start, desc=f"train {config.task}", unit="step",
+             disable=not progress, dynamic_ncols=True)
+  step = start
+  t0, images_since, train_seconds = time.perf_counter(), 0, 0.0
+  last = {}
+  try:
+    with open(metrics_path, "a") as log:
+      while step < end:
+        batch = jax.device_put(task.get_batch(data, config, step), batch_sharding)
+        state, metrics = step_fn(state, batch, step_rng)
+        step += 1
+        images_since += int(config.batch_size)
+        bar.update(1)
+        if step % int(config.log_every) == 0 or step == end:
+          metrics = jax.device_get(metrics)  # fetched only here, so steps stay asynchronous
+          dt = time.perf_counter() - t0
+          train_seconds += dt
+          last = {"step": step, **{k: float(v) for k, v in metrics.items()},
+                  "learning_rate": float(schedule(step - 1)), "images_per_s": images_since / max(dt, 1e-9)}
+          if not np.isfinite(last["loss"]):
+            raise LcdError(f"loss became {last['loss']} at step {step}; lower --config.learning_rate "
+                           f"(now {config.learning_rate}) or check the data")
+          log.write(json.dumps(last) + "\n")
+          log.flush()
+          bar.set_postfix(loss=f"{last['loss']:.4g}")
+          t0, images_since = time.perf_counter(), 0
+        if step % int(config.checkpoint_every) == 0 or step == end:
+          checkpoint.save(mngr, step, state)
+  except KeyboardInterrupt:
+    leaves = jax.tree.leaves(state)
+    if step > start and not any(getattr(x, "is_deleted", lambda: False)() for x in leaves):
+      checkpoint.save(mngr, step, state)
+    raise
+  finally:
+    bar.close()
+    mngr.close()
+
+  summary = {"step": step, "final": last}
+  if step >= int(config.num_steps):
+    params = jax.device_get(state.params)
+    summary.update(task.finish(module, params, config, data, workdir) or {})
+    summary["train_seconds_last_run"] = train_seconds
+    atomic_write_json(os.path.join(workdir, "train_summary.json"), summary)
+  return TrainResult(workdir=workdir, params=jax.device_get(state.params), summary=summary)

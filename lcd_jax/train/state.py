@@ -1,0 +1,35 @@
+"""Train state and optimiser from the config."""
+
+from __future__ import annotations
+
+import optax
+from flax.training import train_state
+
+from lcd_jax.errors import LcdError
+
+TrainState = train_state.TrainState
+
+
+def learning_rate_schedule(config) -> optax.Schedule:
+  base, steps, warmup = float(config.learning_rate), int(config.num_steps), int(config.warmup_steps)
+  if config.schedule == "constant":
+    return optax.join_schedules([optax.linear_schedule(0.0, base, max(warmup, 1)), optax.constant_schedule(base)],
+                                [max(warmup, 1)])
+  if config.schedule == "cosine":
+    return optax.warmup_cosine_decay_schedule(0.0, base, max(warmup, 1), max(steps, warmup + 1), end_value=base * 0.01)
+  raise LcdError(f"config.schedule={config.schedule!r}: use cosine or constant")
+
+
+def make_optimizer(config) -> optax.GradientTransformation:
+  lr = learning_rate_schedule(config)
+  if config.optimizer == "adam":
+    opt = optax.adam(lr)
+  elif config.optimizer == "adamw":
+    opt = optax.adamw(lr, weight_decay=float(config.weight_decay))
+  elif config.optimizer == "sgd":
+    opt = optax.sgd(lr, momentum=0.9)
+  else:
+    raise LcdError(f"config.optimizer={config.optimizer!r}: use adam, adamw or sgd")
+  if float(config.grad_clip) > 0:
+    opt = optax.chain(optax.clip_by_global_norm(float(config.grad_clip)), opt)
+  return opt
