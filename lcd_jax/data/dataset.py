@@ -69,6 +69,9 @@ class Dataset:
     require(which in ("train", "val", "all"), f"split must be train, val or all, got {which!r}")
     if which == "all":
       return self
+    require(self.queries is None or len(self.queries) == self.n_frames,
+            f"{self.name}: split= needs frame-aligned traversals ({len(self.queries) if self.queries is not None else 0} "
+            f"queries vs {self.n_frames} database frames); split the folders yourself instead")
     n = self.n_frames
     cut = int(round(n * (1.0 - val_fraction)))
     sl = slice(0, cut) if which == "train" else slice(cut, n)

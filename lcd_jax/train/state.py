@@ -11,12 +11,13 @@ TrainState = train_state.TrainState
 
 
 def learning_rate_schedule(config) -> optax.Schedule:
-  base, steps, warmup = float(config.learning_rate), int(config.num_steps), int(config.warmup_steps)
+  base, steps, warmup = float(config.learning_rate), int(config.num_steps), max(int(config.warmup_steps), 1)
+  start = base / warmup  # not 0: the first step must move the parameters
   if config.schedule == "constant":
-    return optax.join_schedules([optax.linear_schedule(0.0, base, max(warmup, 1)), optax.constant_schedule(base)],
-                                [max(warmup, 1)])
+    return optax.join_schedules([optax.linear_schedule(start, base, warmup), optax.constant_schedule(base)],
+                                [warmup])
   if config.schedule == "cosine":
-    return optax.warmup_cosine_decay_schedule(0.0, base, max(warmup, 1), max(steps, warmup + 1), end_value=base * 0.01)
+    return optax.warmup_cosine_decay_schedule(start, base, warmup, max(steps, warmup + 1), end_value=base * 0.01)
   raise LcdError(f"config.schedule={config.schedule!r}: use cosine or constant")
 
 

@@ -20,8 +20,8 @@ def train_step(state: TrainState, batch: dict, rng: jax.Array, *, loss_fn: LossF
   rng = jax.random.fold_in(rng, state.step)
   (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, rng)
   new_state = state.apply_gradients(grads=grads)
-  metrics = {"loss": loss, "grad_norm": optax.global_norm(grads),
-             "param_norm": optax.global_norm(new_state.params), **aux}
+  metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads),
+             "param_norm": optax.tree.norm(new_state.params), **aux}
   return new_state, metrics
 
 

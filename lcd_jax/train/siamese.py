@@ -1,0 +1,238 @@
+"""Task: train seed 000's Siamese network on ground-truth pairs of `config.data`.
+
+Losses (`config.loss`): "bce" (pair logits; concat or embedding head),
+"contrastive" (embedding head, margin), "triplet" (embedding head, P x K
+batches mined by `config.mining`: batch_all | batch_hard | semi_hard).
+Initialisation (`config.init`): "scratch", or "autoencoder": the encoder
+weights of the autoencoder workdir `config.init_from`, or, when that is unset,
+of an autoencoder trained first in `<workdir>/pretrain` (`config.pretrain`).
+`config.tune_fraction` > 0 holds the last part of the training split out of
+training (Siamese and autoencoder alike) and scores it too, for tuning without
+touching the validation split. `finish` scores the validation split:
+`workdir/val_metrics.json` (and `tune_metrics.json`).
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lcd_jax import losses, models
+from lcd_jax.data import images as image_io
+from lcd_jax.data import pairs as pair_data
+from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
+from lcd_jax.data.specs import load_dataset
+from lcd_jax.errors import LcdError, require
+from lcd_jax.io_utils import atomic_write_json
+from lcd_jax.train.autoencoder import to_model_input
+
+INITS = ("scratch", "autoencoder")
+PRETRAIN_SUBDIR = "pretrain"
+
+
+def _size(config) -> tuple[int, int]:
+  return tuple(int(v) for v in config.model.input_size)
+
+
+def _check(config) -> None:
+  require(config.loss in losses.LOSSES, f"config.loss={config.loss!r}: use one of {', '.join(losses.LOSSES)}")
+  require(config.loss == "bce" or config.model.head == "embedding",
+          f"config.loss={config.loss} needs a distance: set --config.model.head=embedding "
+          "(the concat head gives logits; train it with --config.loss=bce)")
+  require(config.loss != "triplet" or config.mining in losses.MINING,
+          f"config.mining={config.mining!r}: use one of {', '.join(losses.MINING)}")
+  require(config.init in INITS, f"config.init={config.init!r}: use one of {', '.join(INITS)}")
+  require(0.0 <= float(config.tune_fraction) < 1.0, f"config.tune_fraction={config.tune_fraction}: must be in [0, 1)")
+  if config.loss == "triplet":
+    k = int(config.pairs.per_group)
+    require(k >= 2 and int(config.batch_size) % k == 0,
+            f"config.batch_size={config.batch_size} must be a multiple of config.pairs.per_group={k} (>= 2) "
+            "for P x K triplet batches")
+
+
+def split_datasets(config) -> tuple[Dataset, Dataset | None]:
+  """(training part, tuning part or None) of `config.split` of `config.data`."""
+  ds = load_dataset(config.data, split=config.split)
+  f = float(config.tune_fraction)
+  if f <= 0:
+    return ds, None
+  return ds.split("train", f), ds.split("val", f)
+
+
+def build_model(config):
+  return models.build(config.model)
+
+
+def prepare(config):
+  _check(config)
+  train_ds, tune_ds = split_datasets(config)
+  size = _size(config)
+  pool = image_io.resize(train_ds.all_images(), size)
+  relation = pair_data.build_relation(train_ds, int(config.pairs.neg_gap), images=pool)
+  return {"relation": relation, "train": train_ds, "tune": tune_ds}
+
+
+def init_params(module, rng, config):
+  h, w = _size(config)
+  x = jnp.zeros((2, h, w, 1), jnp.float32)
+  # jitted: op-by-op initialisation compiles every layer separately (tens of seconds)
+  return jax.jit(lambda r: module.init(r, x, method="initialize")["params"])(rng)
+
+
+# --------------------------------------------------------------------------- initialisation
+
+def pretrain_config(config, n_train_frames: int | None = None):
+  """The autoencoder config trained for `init=autoencoder` without `init_from`:
+  `config.pretrain` with the data, split, seed and encoder shape of `config`
+  (and, with tune_fraction, only the frames the Siamese trains on)."""
+  c = config.pretrain.copy_and_resolve_references()
+  data = str(config.data)
+  if n_train_frames is not None and float(config.tune_fraction) > 0:
+    data = f"{data},limit={int(n_train_frames)}"  # limit applies after the split
+  with c.unlocked():
+    c.data, c.split, c.seed = data, str(config.split), int(config.seed)
+    c.model.input_size = tuple(config.model.input_size)
+    c.model.stages = tuple(tuple(s) for s in config.model.stages)
+    c.model.lca_dim = int(config.model.lca_dim)
+  return c
+
+
+def encoder_params_from(init_dir: str):
+  """Encoder parameters of a trained workdir (autoencoder or Siamese)."""
+  from lcd_jax import api
+  model = api.load(init_dir)
+  params = model.variables["params"]
+  require("encoder" in params, f"{init_dir}: this workdir's model has no encoder to initialise from; "
+                               "pass an autoencoder (configs/deconvnet_ae.py) workdir as --config.init_from")
+  return params["encoder"]
+
+
+def load_encoder(params, encoder, source: str):
+  """`params` with its encoder replaced by `encoder`, which must have the same tree and shapes."""
+  want = jax.tree_util.tree_flatten_with_path(params["encoder"])[0]
+  got = jax.tree_util.tree_flatten_with_path(encoder)[0]
+  want_shapes = {jax.tree_util.keystr(k): np.shape(v) for k, v in want}
+  got_shapes = {jax.tree_util.keystr(k): np.shape(v) for k, v in got}
+  if want_shapes != got_shapes:
+    diff = sorted(k for k in set(want_shapes) | set(got_shapes) if want_shapes.get(k) != got_shapes.get(k))
+    k = diff[0]
+    raise LcdError(f"{source}: its encoder does not fit this model ({k}: {got_shapes.get(k)} there, "
+                   f"{want_shapes.get(k)} here); use the same model.input_size, model.stages and "
+                   "model.lca_dim as that autoencoder, or --config.init=scratch")
+  enc = jax.tree.map(lambda w, v: jnp.asarray(v, dtype=jnp.asarray(w).dtype), params["encoder"], encoder)
+  return {**params, "encoder": enc}
+
+
+def warm_start(params, config, workdir: str | None = None):
+  """init=autoencoder: encoder weights from `init_from`, or from an autoencoder
+  trained (and resumed, if interrupted) in `<workdir>/pretrain`."""
+  if config.init == "scratch":
+    return params
+  init_from = config.init_from
+  if init_from is None:
+    require(workdir is not None,
+            "config.init=autoencoder without config.init_from needs the workdir to pretrain in; "
+            "pass --config.init_from=AE_WORKDIR (train one with configs/deconvnet_ae.py)")
+    from lcd_jax.train.loop import train_and_evaluate
+    init_from = os.path.join(workdir, PRETRAIN_SUBDIR)
+    train_ds, _ = split_datasets(config)
+    train_and_evaluate(pretrain_config(config, train_ds.n_frames), init_from)
+  return load_encoder(params, encoder_params_from(init_from), init_from)
+
+
+# --------------------------------------------------------------------------- loss
+
+def loss_fn(module, config):
+  kind, margin, augment = config.loss, float(config.margin), config.augment
+  mining = losses.MINING.get(config.mining)
+
+  def aug(rng, x_BxHxW):
+    x = to_model_input(x_BxHxW)[..., 0]
+    if augment.enabled:
+      from lcd_jax.data.preprocess import augment_batch
+      x = augment_batch(rng, x, brightness=float(augment.brightness), contrast=float(augment.contrast),
+                        shift=int(augment.shift))
+    return x[..., None]
+
+  def fn(params, batch, rng):
+    k_aug, k_drop = jax.random.split(rng)
+    variables = {"params": params}
+    if kind == "triplet":
+      z = module.apply(variables, aug(k_aug, batch["x"]), train=True, rngs={"dropout": k_drop})
+      D = module.apply(variables, z, z, method="distance_matrix")
+      loss, active = mining(D, batch["pos"], batch["neg"], margin)
+      d_pos = jnp.sum(jnp.where(batch["pos"], D, 0.0)) / jnp.maximum(jnp.sum(batch["pos"]), 1)
+      d_neg = jnp.sum(jnp.where(batch["neg"], D, 0.0)) / jnp.maximum(jnp.sum(batch["neg"]), 1)
+      return loss, {"active": active, "d_pos": d_pos, "d_neg": d_neg}
+    b = batch["a"].shape[0]
+    x = aug(k_aug, jnp.concatenate([batch["a"], batch["b"]]))
+    k_enc, k_head = jax.random.split(k_drop)
+    z = module.apply(variables, x, train=True, rngs={"dropout": k_enc})
+    za, zb = z[:b], z[b:]
+    label = batch["label"]
+    if kind == "bce":
+      logits = module.apply(variables, za, zb, train=True, method="pair_logits", rngs={"dropout": k_head})
+      acc = jnp.mean((logits >= 0) == (label > 0.5))
+      return losses.bce_with_logits(logits, label), {"accuracy": acc}
+    d = module.apply(variables, za, zb, method="pair_distance")
+    same = label > 0.5
+    metrics = {"d_pos": jnp.sum(jnp.where(same, d, 0)) / jnp.maximum(jnp.sum(same), 1),
+               "d_neg": jnp.sum(jnp.where(same, 0, d)) / jnp.maximum(jnp.sum(~same), 1)}
+    return losses.contrastive_loss(d, same, margin), metrics
+  return fn
+
+
+def get_batch(data, config, step: int) -> dict:
+  rel = data["relation"]
+  seed, bs = int(config.seed), int(config.batch_size)
+  if config.loss == "triplet":
+    k = int(config.pairs.per_group)
+    pk = pair_data.sample_pk(rel, bs // k, k, seed, step)
+    return {"x": rel.images[pk["items"]], "pos": pk["pos"], "neg": pk["neg"]}
+  p = pair_data.sample_pairs(rel, bs, seed, step)
+  return {"a": rel.images[p["a"]], "b": rel.images[p["b"]], "label": p["label"]}
+
+
+# --------------------------------------------------------------------------- evaluation
+
+def _scalars(d: dict) -> dict:
+  return {k: (float(v) if isinstance(v, (float, np.floating)) else int(v))
+          for k, v in d.items() if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)}
+
+
+def evaluate(model, dataset: Dataset, config) -> dict:
+  """Protocol metrics (R@1, R@100P, AP) and pair metrics of a trained Siamese `model` on `dataset`."""
+  from lcd_jax.eval import protocol
+  bs = int(config.eval.batch_size)
+  db = model.describe(dataset.frames, batch_size=bs)
+  q = db if dataset.queries is None else model.describe(dataset.queries, batch_size=bs)
+  S = model.similarity(q, db)
+  place = _scalars(protocol.evaluate_similarity(S, dataset))
+  in_seq = dataset.protocol == IN_SEQUENCE
+  pairs, labels = protocol.balanced_pairs(dataset.gt, neg_gap=int(config.eval.neg_gap), in_sequence=in_seq,
+                                          rng=np.random.default_rng(int(config.seed)),
+                                          max_pairs=int(config.eval.max_pairs))
+  scores = S[pairs[:, 0], pairs[:, 1]]
+  if model.config.model.head == "concat":
+    threshold, rule = 0.0, "sigmoid 0.5 (logit 0)"
+  else:
+    threshold, rule = protocol.choose_threshold(scores, labels), "chosen on these pairs (best accuracy)"
+  pair = _scalars(protocol.pair_metrics(scores, labels, threshold))
+  return {"dataset": dataset.name, "protocol_name": dataset.protocol, "n_frames": dataset.n_frames,
+          "protocol": place, "pairs": {**pair, "n_pairs": int(len(labels))}, "threshold_rule": rule}
+
+
+def finish(module, params, config, data, workdir):
+  from lcd_jax.api import Model
+  model = Model(config=config, module=module, variables={"params": params})
+  out = {"val": evaluate(model, load_dataset(config.data, split="val"), config)}
+  atomic_write_json(os.path.join(workdir, "val_metrics.json"), out["val"])
+  if data.get("tune") is not None:
+    out["tune"] = evaluate(model, data["tune"], config)
+    atomic_write_json(os.path.join(workdir, "tune_metrics.json"), out["tune"])
+  return {f"{name}_{k}": v for name, m in out.items() for k, v in {**m["protocol"], **{
+      f"pair_{pk}": pv for pk, pv in m["pairs"].items()}}.items()
+          if k in ("r_at_1", "r_at_100p", "ap", "pair_accuracy", "pair_f1", "pair_roc_auc")}

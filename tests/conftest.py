@@ -1,0 +1,43 @@
+"""Shared fixtures. JAX flags are never set at import time of the package; tests
+that need several devices run in a subprocess with XLA_FLAGS."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SHARED = os.environ.get("LCD_SHARED", os.path.join(REPO, "..", "shared"))
+NORDLAND_A = os.path.join(SHARED, "datasets", "nordland64", "nordland64_A.npz")
+GROUNDTRUTH = os.path.join(SHARED, "datasets", "groundtruth")
+
+
+def need_shared(path: str) -> str:
+  if not os.path.exists(path):
+    pytest.skip(f"shared data not found at {path} (set LCD_SHARED to the shared/ folder)")
+  return path
+
+
+@pytest.fixture
+def tiny_npz(tmp_path):
+  """Spec of a 48-frame 32x64 npz of smooth random images (structured enough to reconstruct)."""
+  rng = np.random.default_rng(0)
+  base = rng.random((48, 8, 16)).astype(np.float32)
+  import cv2
+  imgs = np.stack([cv2.resize(b, (64, 32), interpolation=cv2.INTER_CUBIC) for b in base])
+  imgs = (np.clip(imgs, 0, 1) * 255).astype(np.uint8)
+  path = tmp_path / "tiny.npz"
+  np.savez(path, images=imgs)
+  return f"npz:{path}"
+
+
+def tiny_ae_config(data: str, **overrides):
+  """The default AE config shrunk to 32x64 inputs and a few steps."""
+  from lcd_jax.config_utils import apply_overrides, load_config
+  config = load_config(os.path.join(REPO, "configs", "deconvnet_ae.py"))
+  base = {"data": data, "model.input_size": (32, 64), "model.lca_dim": 8, "num_steps": 6, "batch_size": 4,
+          "log_every": 2, "checkpoint_every": 2, "warmup_steps": 2}
+  base.update(overrides)
+  return apply_overrides(config, base)

@@ -1,0 +1,118 @@
+"""Training: golden one-step values, checkpoint round trip, exact resume, no retracing."""
+
+import json
+import os
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lcd_jax
+from lcd_jax.errors import LcdError
+from lcd_jax.train import autoencoder, loop
+from lcd_jax.train.state import TrainState, make_optimizer
+from lcd_jax.train.step import train_step
+from tests.conftest import tiny_ae_config
+
+# Golden values of one step on fixed fake data (seed 0). If a deliberate change to
+# the model, initialisers, loss or optimiser moves them, re-run this test, check
+# that the new loss is still plausible (~0.08 for these inputs), and paste the
+# printed values here; an unexplained change is a regression.
+GOLDEN_LOSS = 0.08085627853870392
+GOLDEN_GRAD_NORM = 0.012572876177728176
+
+
+def _one_step(config):
+  module = autoencoder.build_model(config)
+  params = autoencoder.init_params(module, jax.random.key(0), config)
+  state = TrainState.create(apply_fn=module.apply, params=params, tx=make_optimizer(config))
+  x = (np.arange(4 * 32 * 64).reshape(4, 32, 64) * 37 % 251).astype(np.uint8)
+  step = jax.jit(chex.assert_max_traces(lambda s, b, r: train_step(s, b, r, loss_fn=autoencoder.loss_fn(module, config)),
+                                        n=1))
+  state, metrics = step(state, {"image": x}, jax.random.key(1))
+  state, metrics2 = step(state, {"image": x}, jax.random.key(1))  # same shapes: must not retrace
+  return metrics, metrics2
+
+
+def test_one_step_matches_golden_values(tiny_npz):
+  metrics, metrics2 = _one_step(tiny_ae_config(tiny_npz))
+  loss, gnorm = float(metrics["loss"]), float(metrics["grad_norm"])
+  print(f"GOLDEN_LOSS = {loss!r}\nGOLDEN_GRAD_NORM = {gnorm!r}")
+  np.testing.assert_allclose(loss, GOLDEN_LOSS, rtol=1e-4, err_msg="one-step loss moved: see the comment above")
+  np.testing.assert_allclose(gnorm, GOLDEN_GRAD_NORM, rtol=1e-3, err_msg="grad norm moved: see the comment above")
+  assert float(metrics2["loss"]) != loss  # the step changed the parameters
+
+
+def test_train_writes_metrics_checkpoints_and_picture(tiny_npz, tmp_path):
+  workdir = str(tmp_path / "run")
+  result = loop.train_and_evaluate(tiny_ae_config(tiny_npz), workdir, progress=False)
+  lines = [json.loads(l) for l in open(os.path.join(workdir, "metrics.jsonl"))]
+  assert [l["step"] for l in lines] == [2, 4, 6]
+  for key in ("loss", "grad_norm", "learning_rate", "images_per_s", "param_norm"):
+    assert all(np.isfinite(l[key]) for l in lines), key
+  assert os.path.exists(os.path.join(workdir, "reconstructions.png"))
+  assert json.load(open(os.path.join(workdir, "config.json")))["num_steps"] == 6
+  model = lcd_jax.load(workdir)
+  chex.assert_trees_all_close(model.variables["params"], result.params)
+
+
+def test_interrupted_run_resumes_to_identical_parameters(tiny_npz, tmp_path):
+  config = tiny_ae_config(tiny_npz)
+  full = loop.train_and_evaluate(config, str(tmp_path / "full"), progress=False)
+  split_dir = str(tmp_path / "split")
+  part = loop.train_and_evaluate(config, split_dir, stop_at_step=3, progress=False)
+  assert part.summary["step"] == 3
+  resumed = loop.train_and_evaluate(config, split_dir, progress=False)
+  assert resumed.summary["step"] == 6
+  chex.assert_trees_all_close(resumed.params, full.params, rtol=1e-6, atol=1e-7)
+  steps = [json.loads(l)["step"] for l in open(os.path.join(split_dir, "metrics.jsonl"))]
+  assert steps == [2, 3, 4, 6]  # the stop at 3 logs once; nothing duplicated after resume
+
+
+def test_resuming_with_another_config_is_refused(tiny_npz, tmp_path):
+  workdir = str(tmp_path / "run")
+  loop.train_and_evaluate(tiny_ae_config(tiny_npz), workdir, stop_at_step=2, progress=False)
+  with pytest.raises(LcdError, match="different config"):
+    loop.train_and_evaluate(tiny_ae_config(tiny_npz, learning_rate=0.1), workdir, progress=False)
+
+
+def test_corrupt_checkpoint_names_the_directory(tiny_npz, tmp_path):
+  workdir = str(tmp_path / "run")
+  loop.train_and_evaluate(tiny_ae_config(tiny_npz), workdir, stop_at_step=2, progress=False)
+  step_dir = os.path.join(workdir, "checkpoints", "2")
+  for root, _, files in os.walk(step_dir):
+    for name in files:
+      with open(os.path.join(root, name), "wb") as f:
+        f.write(b"garbage")
+  with pytest.raises(LcdError, match="checkpoints/2"):
+    lcd_jax.load(workdir)
+
+
+def test_nonfinite_loss_stops_with_advice(tiny_npz, tmp_path):
+  with pytest.raises(LcdError, match="learning_rate"):
+    loop.train_and_evaluate(tiny_ae_config(tiny_npz, learning_rate=1e12, grad_clip=0.0, num_steps=4),
+                            str(tmp_path / "run"), progress=False)
+
+
+def test_encode_is_pure_and_traced_once(tiny_npz, tmp_path):
+  workdir = str(tmp_path / "run")
+  loop.train_and_evaluate(tiny_ae_config(tiny_npz, num_steps=2), workdir, progress=False)
+  model = lcd_jax.load(workdir)
+  enc = jax.jit(chex.assert_max_traces(lcd_jax.encode, n=1), static_argnums=0)
+  x = np.random.default_rng(0).integers(0, 255, (5, 32, 64), dtype=np.uint8)
+  z1 = enc(model.module, model.variables, x)
+  z2 = enc(model.module, model.variables, x[::-1].copy())
+  np.testing.assert_allclose(np.asarray(z2)[::-1], z1, rtol=1e-5, atol=1e-6)
+  # Composes with vmap and grad in the caller's code.
+  zv = jax.vmap(lambda im: lcd_jax.encode(model.module, model.variables, im[None])[0])(jnp.asarray(x))
+  np.testing.assert_allclose(zv, z1, rtol=1e-4, atol=1e-5)
+  g = jax.grad(lambda im: lcd_jax.compare(model.module, model.variables,
+                                          lcd_jax.encode(model.module, model.variables, im), z1[:1]).sum())(
+      jnp.asarray(x[:1], jnp.float32) / 255.0)
+  assert g.shape == (1, 32, 64) and np.isfinite(np.asarray(g)).all()
+  # The numpy convenience gives the same descriptors, batched with padding.
+  np.testing.assert_allclose(model.describe(x, batch_size=2), z1, rtol=1e-5, atol=1e-6)
+  s = model.similarity(z1, z1)
+  np.testing.assert_allclose(np.diag(s), 1.0, rtol=1e-5)
