@@ -18,6 +18,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.model.input_size = (96, 336)            # (H, W), divisible by 2 ** len(stages)
   c.model.stages = ((2, 3), (5, 8), (5,))   # conv widths per pooled stage (seed 002)
   c.model.lca_dim = 40                      # LCA-enc output per channel: descriptor = 5 x 40
+  c.model.activation = "elu"                # elu | relu | leaky_relu (relu units die at these widths)
 
   c.loss = "mse"                            # mse | l1
   c.optimizer = "adam"                      # adam | adamw | sgd

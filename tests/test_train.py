@@ -20,8 +20,8 @@ from tests.conftest import tiny_ae_config
 # the model, initialisers, loss or optimiser moves them, re-run this test, check
 # that the new loss is still plausible (~0.08 for these inputs), and paste the
 # printed values here; an unexplained change is a regression.
-GOLDEN_LOSS = 0.08085627853870392
-GOLDEN_GRAD_NORM = 0.012572876177728176
+GOLDEN_LOSS = 0.08087500929832458
+GOLDEN_GRAD_NORM = 0.03329218178987503
 
 
 def _one_step(config):

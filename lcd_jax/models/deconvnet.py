@@ -24,6 +24,15 @@ import jax.numpy as jnp
 from lcd_jax.models.switch_pool import max_pool_with_switches, unpool
 
 
+ACTIVATIONS = {"elu": nn.elu, "relu": nn.relu, "leaky_relu": lambda x: nn.leaky_relu(x, 0.1)}
+
+
+def activation_fn(name: str):
+  if name not in ACTIVATIONS:
+    raise ValueError(f"activation {name!r}: use one of {', '.join(ACTIVATIONS)}")
+  return ACTIVATIONS[name]
+
+
 def l2_normalize(x: jax.Array, axis: int = -1, eps: float = 1e-8) -> jax.Array:
   return x / jnp.sqrt(jnp.sum(x * x, axis=axis, keepdims=True) + eps)
 
@@ -45,9 +54,11 @@ class Encoder(nn.Module):
   """Conv stages with switch pooling, then the LCA encoder. Returns (code_BxCxK, intermediates)."""
   stages: Sequence[Sequence[int]] = ((2, 3), (5, 8), (5,))
   lca_dim: int = 40
+  activation: str = "elu"
 
   @nn.compact
   def __call__(self, x_BxHxWx1: jax.Array):
+    act = activation_fn(self.activation)
     inter = {}
     switches = []
     x = x_BxHxWx1
@@ -55,7 +66,7 @@ class Encoder(nn.Module):
     for s, widths in enumerate(self.stages):
       for width in widths:
         n += 1
-        x = nn.relu(nn.Conv(width, (3, 3), padding=1, name=f"conv{n}")(x))
+        x = act(nn.Conv(width, (3, 3), padding=1, name=f"conv{n}")(x))
         inter[f"conv{n}"] = x
       x, sw = max_pool_with_switches(x)
       switches.append(sw)
@@ -73,13 +84,15 @@ class Decoder(nn.Module):
   stages: Sequence[Sequence[int]] = ((2, 3), (5, 8), (5,))
   plane_hw: tuple[int, int] = (12, 42)
   out_channels: int = 1
+  activation: str = "elu"
 
   @nn.compact
   def __call__(self, code_BxCxK: jax.Array, switches: Sequence[jax.Array]):
+    act = activation_fn(self.activation)
     inter = {}
     b, c, _ = code_BxCxK.shape
     h, w = self.plane_hw
-    x = nn.relu(ChannelwiseDense(h * w, name="lca_dec")(code_BxCxK.transpose(0, 2, 1)))  # (B, C, h*w)
+    x = act(ChannelwiseDense(h * w, name="lca_dec")(code_BxCxK.transpose(0, 2, 1)))  # (B, C, h*w)
     x = x.transpose(0, 2, 1).reshape(b, h, w, c)
     inter["lca_dec"] = x
     in_widths = [self.out_channels] + [wd for stage in self.stages for wd in stage][:-1]
@@ -94,7 +107,7 @@ class Decoder(nn.Module):
         n_deconv += 1
         x = nn.ConvTranspose(in_widths[conv_index], (3, 3), padding="SAME", name=f"deconv{n_deconv}")(x)
         if conv_index > 0:
-          x = nn.relu(x)
+          x = act(x)
         inter[f"deconv{n_deconv}"] = x
     return x, inter
 
@@ -104,14 +117,15 @@ class DeconvNetAE(nn.Module):
   input_size: tuple[int, int] = (96, 336)
   stages: Sequence[Sequence[int]] = ((2, 3), (5, 8), (5,))
   lca_dim: int = 40
+  activation: str = "elu"  # the seed names none; ReLU units die in these 2-5 channel layers (measured)
 
   def setup(self):
     factor = 2 ** len(self.stages)
     h, w = self.input_size
     if h % factor or w % factor:
       raise ValueError(f"input size {h}x{w} must be divisible by {factor} ({len(self.stages)} pooling layers)")
-    self.encoder = Encoder(self.stages, self.lca_dim)
-    self.decoder = Decoder(self.stages, (h // factor, w // factor), 1)
+    self.encoder = Encoder(self.stages, self.lca_dim, self.activation)
+    self.decoder = Decoder(self.stages, (h // factor, w // factor), 1, self.activation)
 
   def __call__(self, x_BxHxWx1: jax.Array):
     code, enc = self.encoder(x_BxHxWx1)
