@@ -77,16 +77,36 @@ def decode_images(paths: list[str], size: tuple[int, int] | None, desc: str = "d
     im = image_io.read_grey(p)
     return im if size is None else image_io.resize(im, size)
 
+  first = one(paths[0])
+  # Filled in place: a list of frames plus np.stack would need twice the memory
+  # (KITTI 00 at full size is 2 GB).
+  out = np.empty((len(paths),) + first.shape, np.uint8)
+  out[0] = first
   workers = max(1, min(8, os.cpu_count() or 1))
-  with ThreadPoolExecutor(workers) as pool:
-    ims = list(tqdm(pool.map(one, paths), total=len(paths), desc=desc, unit="img",
-                    file=sys.stderr, disable=None, leave=False))
-  first = ims[0].shape
-  for p, im in zip(paths, ims):
-    if im.shape != first:
-      raise LcdError(f"{p}: image is {im.shape[0]}x{im.shape[1]} but {paths[0]} is {first[0]}x{first[1]}; "
-                     "pass size=HxW to resize all frames to one size")
-  return np.stack(ims)
+  pool = ThreadPoolExecutor(workers)
+  try:
+    bar = tqdm(pool.map(one, paths[1:]), total=len(paths), initial=1, desc=desc, unit="img",
+               file=sys.stderr, disable=None, leave=False)
+    for i, (p, im) in enumerate(zip(paths[1:], bar), start=1):
+      if im.shape != first.shape:
+        raise LcdError(f"{p}: image is {im.shape[0]}x{im.shape[1]} but {paths[0]} is "
+                       f"{first.shape[0]}x{first.shape[1]}; pass size=HxW to resize all frames to one size")
+      out[i] = im
+  finally:
+    # On an error (or Ctrl-C) do not decode the rest of a 4000-image folder first.
+    pool.shutdown(wait=True, cancel_futures=True)
+  return out
+
+
+def clear_cache() -> int:
+  """Deletes every cached frame file; returns how many were removed."""
+  directory = cache_dir()
+  if directory is None or not os.path.isdir(directory):
+    return 0
+  names = [n for n in os.listdir(directory) if n.startswith("frames-") and n.endswith(".npz")]
+  for n in names:
+    os.unlink(os.path.join(directory, n))
+  return len(names)
 
 
 def _read_cache(path: str, n: int, size: tuple[int, int] | None) -> np.ndarray | None:

@@ -88,6 +88,9 @@ def _is_numeric(a) -> bool:
   return isinstance(a, np.ndarray) and (a.dtype.kind in "biuf")
 
 
+_UNNAMED = ("array", "text")  # placeholder names of the single array in .npy / .txt files
+
+
 def _pick(path: str, arrays: dict[str, np.ndarray], key: str | None) -> np.ndarray:
   """The single matrix among named arrays, or a one-line error."""
   if key is not None:
@@ -106,8 +109,9 @@ def _pick(path: str, arrays: dict[str, np.ndarray], key: str | None) -> np.ndarr
     raise LcdError(f"{path}: several candidate ground-truth variables ({listing}); "
                    "keep one matrix per file or choose it with gt_key=NAME")
   (name, a), = cands.items()
-  require(_is_numeric(a), f"{path}: variable {name!r} is not numeric (dtype {a.dtype}); save a numeric N x N matrix")
-  require(a.ndim == 2, f"{path}: variable {name!r} is {a.ndim}-D with shape {a.shape}; "
+  what = "the array" if name in _UNNAMED else f"variable {name!r}"
+  require(_is_numeric(a), f"{path}: {what} is not numeric (dtype {a.dtype}); save a numeric N x N matrix")
+  require(a.ndim == 2, f"{path}: {what} is {a.ndim}-D with shape {a.shape}; "
                        "ground truth must be one N x N matrix (save one slice per file)")
   return a
 

@@ -35,7 +35,8 @@ class Calibration:
   """Pinhole intrinsics and distortion.
 
   model="pinhole": dist = OpenCV (k1, k2, p1, p2[, k3[, k4, k5, k6]]).
-  model="fisheye": dist = Kannala-Brandt (k1, k2, k3, k4), `cv2.fisheye`.
+  model="fisheye": dist = Kannala-Brandt (k1, k2, k3, k4), `cv2.fisheye`; all zero is the
+  equidistant lens (r = f * theta), so even then undistortion changes the image.
   """
   fx: float
   fy: float
@@ -260,6 +261,8 @@ def augment_batch(rng: jax.Array, x_BxHxW: jax.Array, brightness: float = 0.0, c
   axis (B, H, W, 1) is kept. Already jitted; also traceable inside a caller's jit.
   """
   x = jnp.asarray(x_BxHxW)
+  if not jnp.issubdtype(x.dtype, jnp.floating):  # dtypes are static: this check costs nothing under jit
+    raise TypeError(f"augment_batch needs float images in [0, 1], got {x.dtype}; divide uint8 frames by 255")
   squeeze = x.ndim == 4
   x_BxHxW = x[..., 0] if squeeze else x
   b_, h, w = x_BxHxW.shape
@@ -267,7 +270,8 @@ def augment_batch(rng: jax.Array, x_BxHxW: jax.Array, brightness: float = 0.0, c
   bright_B = jax.random.uniform(k_b, (b_,), minval=-1.0, maxval=1.0) * brightness
   gain_B = 1.0 + jax.random.uniform(k_c, (b_,), minval=-1.0, maxval=1.0) * contrast
   mean_B = x_BxHxW.mean(axis=(1, 2))
-  y = (gain_B[:, None, None] * (x_BxHxW - mean_B[:, None, None]) + mean_B[:, None, None]
+  # Written as x + change so that zero brightness and contrast return x exactly.
+  y = (x_BxHxW + (gain_B - 1.0)[:, None, None] * (x_BxHxW - mean_B[:, None, None])
        + bright_B[:, None, None])
   y = jnp.clip(y, 0.0, 1.0).astype(x_BxHxW.dtype)
   if shift > 0:

@@ -109,7 +109,7 @@ def _as_frames(arr: np.ndarray, where: str) -> np.ndarray:
 
 
 def _load_npz(spec: Spec) -> Dataset:
-  """npz:PATH[,key=ARRAY][,gt=ARRAY_OR_FILE]: an image array (default key 'images' or the only array)."""
+  """npz:PATH[,key=ARRAY][,gt=ARRAY_OR_FILE][,gt_key=NAME]: an image array (default key 'images' or the only array)."""
   with _open_npz(spec.path) as z:
     keys = list(z.keys())
     key = spec.get("key") or ("images" if "images" in keys else (keys[0] if len(keys) == 1 else None))
@@ -123,7 +123,7 @@ def _load_npz(spec: Spec) -> Dataset:
         gt = np.asarray(z[gt_opt]) != 0
       else:
         from lcd_jax.data import groundtruth
-        gt = groundtruth.load_matrix(gt_opt, n_frames=len(frames))
+        gt = groundtruth.load_matrix(os.path.expanduser(gt_opt), n_frames=len(frames), key=spec.get("gt_key"))
   return Dataset(name=spec.text, protocol=IN_SEQUENCE, frames=frames, gt=gt,
                  exclude=int(spec.get("exclude", 0)))
 
@@ -150,14 +150,14 @@ def _load_nordland(spec: Spec) -> Dataset:
 
 
 def _load_folder(spec: Spec) -> Dataset:
-  """folder:DIR[,gt=FILE]: images in natural sort order, optional GT matrix file."""
+  """folder:DIR[,gt=FILE][,gt_key=NAME]: images in natural sort order, optional GT matrix file (see groundtruth.py)."""
   paths = image_io.list_images(spec.path)
   from lcd_jax.data import cache
   frames = cache.read_images_cached(paths, size=image_io.parse_size(spec.options["size"]) if "size" in spec.options else None)
   gt = None
   if spec.get("gt"):
     from lcd_jax.data import groundtruth
-    gt = groundtruth.load_matrix(spec.get("gt"), n_frames=len(frames))
+    gt = groundtruth.load_matrix(os.path.expanduser(spec.get("gt")), n_frames=len(frames), key=spec.get("gt_key"))
   return Dataset(name=spec.text, protocol=IN_SEQUENCE, frames=frames, gt=gt,
                  exclude=int(spec.get("exclude", 0)))
 

@@ -55,8 +55,12 @@ class World:
 
 
 def make_world(seed: int = 0, blocks: int = 6, n_textures: int = 40, alias: float = 0.3,
-               n_objects: int = 48) -> World:
-  """Builds the world of `seed`: blocks x blocks city blocks, `n_objects` moving sprites."""
+               n_objects: int = 48, season: float = 0.6) -> World:
+  """Builds the world of `seed`: blocks x blocks city blocks, `n_objects` moving sprites.
+
+  `alias` is the fraction of blocks whose facades copy another block's; `season`
+  (0..1) how strongly the autumn / winter / spring textures differ from summer.
+  """
   rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5157]))
   sizes_x = rng.integers(3, 6, size=blocks)
   sizes_y = rng.integers(3, 6, size=blocks)
@@ -103,6 +107,10 @@ def make_world(seed: int = 0, blocks: int = 6, n_textures: int = 40, alias: floa
   tex = _make_textures(rng, n_textures)
   sky = np.array([[150, 205, 215], [120, 165, 170], [175, 200, 205], [160, 215, 220]], np.float32)
   floor = np.array([[70, 105], [55, 85], [200, 185], [80, 110]], np.float32)
+  # Seasons drawn as a shift away from summer, of strength `season`.
+  tex = tex[:1] + np.float32(season) * (tex - tex[:1])
+  sky = sky[:1] + np.float32(season) * (sky - sky[:1])
+  floor = floor[:1] + np.float32(season) * (floor - floor[:1])
   obj = _make_objects(rng, n_objects, street_x, street_y)
   return World(int(seed), tex_id, height, tex, sky, floor, street_x, street_y, obj)
 
@@ -159,9 +167,10 @@ def _facade(rng, zz, uu, plain=False):
   base = rng.uniform(70, 200)
   img = np.full(zz.shape, base, np.float32)
   win = np.zeros(zz.shape, bool)
-  if plain:
-    img += 12.0 * np.sin(zz * 7.0)
-    return img, win
+  if plain:   # the boundary wall: concrete panels with joints, 3 per cell and every 1.2 units
+    joint = (np.mod(uu * 3, 1.0) < 0.08) | (np.mod(zz, 1.2) < 0.07)
+    img = np.where(joint, base - 45.0, img + 10.0 * np.sin(uu * 19.0))
+    return np.clip(img + rng.normal(0.0, 4.0, img.shape), 0, 255), win
   kind = rng.integers(5)
   ground = rng.uniform(0.55, 0.95)
   if kind == 0 or kind == 4:   # window grid; 4 = also brick courses
