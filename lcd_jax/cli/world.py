@@ -31,44 +31,50 @@ def add_arguments(p):
 
 
 def run(args) -> int:
+  summary = draw(args.spec, args.out, stream=args.stream, chunk=args.chunk, speed_seconds=args.speed)
+  print(json.dumps({k: v for k, v in summary.items() if k != "config"}, indent=2))
+  return 0
+
+
+def draw(spec_text: str, out: str, *, stream: bool = False, chunk: int = 1024, speed_seconds: float = 0.0) -> dict:
+  """Writes the world pictures (and optionally a streamed full render) into `out`; returns the summary."""
   from lcd_jax.data import world
   from lcd_jax.data.specs import parse_spec
   from lcd_jax.errors import require
   from lcd_jax.io_utils import atomic_save_npz, atomic_write_json
 
-  spec = parse_spec(args.spec)
-  require(spec.scheme == "synthetic", f"--spec {args.spec!r}: lcd world draws synthetic: specs only, "
+  spec = parse_spec(spec_text)
+  require(spec.scheme == "synthetic", f"--spec {spec_text!r}: lcd world draws synthetic: specs only, "
                                       "e.g. --spec synthetic:frames=2000,seed=0")
-  require(args.chunk >= 1, f"--chunk {args.chunk}: must be positive")
+  require(chunk >= 1, f"--chunk {chunk}: must be positive")
   cfg = world.parse_config(spec)
-  os.makedirs(args.out, exist_ok=True)
+  os.makedirs(out, exist_ok=True)
   seq = world.make_sequence(cfg)
   pairs = world.gt_pairs(seq.poses, cfg.radius, cfg.max_angle, cfg.gt_gap)
   summary = {
-      "spec": args.spec, "n_frames": cfg.frames, "image_size": list(cfg.size),
+      "spec": spec_text, "n_frames": cfg.frames, "image_size": list(cfg.size),
       "n_queries": int(len(np.unique(pairs[:, 0]))), "n_gt_pairs": int(len(pairs)),
       "n_traversals": int(seq.traversal.max()) + 1, "map_cells": list(seq.world.map_shape),
       "n_objects": seq.world.n_objects, "exclude": cfg.exclude, "gt_gap": cfg.gt_gap,
       "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()},
   }
-  _frames_figure(world, seq, pairs, os.path.join(args.out, "world_frames.png"))
-  _gt_figure(seq, pairs, os.path.join(args.out, "world_gt.png"))
-  if args.stream:
+  _frames_figure(world, seq, pairs, os.path.join(out, "world_frames.png"))
+  _gt_figure(seq, pairs, os.path.join(out, "world_gt.png"))
+  if stream:
     t0, n, label_counts = time.perf_counter(), 0, np.zeros(4, np.int64)
-    for ch in world.iter_frames(cfg, chunk=args.chunk, progress=True):
+    for ch in world.iter_frames(cfg, chunk=chunk, progress=True):
       n += len(ch.frames)
       label_counts += np.bincount(ch.labels.reshape(-1), minlength=4)[:4]
     dt = time.perf_counter() - t0
     summary.update(stream_frames=n, stream_seconds=round(dt, 2), stream_frames_per_s=round(n / dt, 1),
                    label_fractions={k: float(v) for k, v in zip(LABEL_NAMES, label_counts / label_counts.sum())})
-    atomic_save_npz(os.path.join(args.out, "world_gt_pairs.npz"), pairs=pairs, poses=seq.poses,
+    atomic_save_npz(os.path.join(out, "world_gt_pairs.npz"), pairs=pairs, poses=seq.poses,
                     traversal=seq.traversal)
-  if args.speed > 0:
-    summary["render_frames_per_s"] = round(world.measure_render_speed(cfg.size, seconds=args.speed), 1)
+  if speed_seconds > 0:
+    summary["render_frames_per_s"] = round(world.measure_render_speed(cfg.size, seconds=speed_seconds), 1)
   summary["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
-  atomic_write_json(os.path.join(args.out, "world_summary.json"), summary)
-  print(json.dumps({k: v for k, v in summary.items() if k != "config"}, indent=2))
-  return 0
+  atomic_write_json(os.path.join(out, "world_summary.json"), summary)
+  return summary
 
 
 def _pick_pairs(seq, pairs, k, rng):

@@ -1,0 +1,57 @@
+"""The main job on the built-in procedural world (`make demo`, `lcd demo`).
+
+Trains the seed-002 autoencoder on one world (seed 1), evaluates it per
+PROTOCOL.md on an unseen world (seed 0) beside the classic baselines, and
+writes into the workdir: `model/` (the training workdir), `eval.json` with
+`eval_pr.png` and `eval_similarity.png`, `world_frames.png` / `world_gt.png`.
+"""
+
+from __future__ import annotations
+
+import os
+
+from lcd_jax.config_utils import load_config
+
+CONFIGS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+TRAIN_WORLD = "synthetic:frames=2000,seed=1"
+EVAL_WORLD = "synthetic:frames=2000,seed=0"
+BASELINES = ("raw", "patchnorm", "hog", "seqslam")
+
+
+def run_demo(workdir: str = "runs/demo", *, steps: int = 800, train_spec: str = TRAIN_WORLD,
+             eval_spec: str = EVAL_WORLD, baselines=BASELINES, detector: bool = True) -> dict:
+  from lcd_jax import api
+  from lcd_jax.cli import world as world_cli
+  from lcd_jax.data.specs import load_dataset
+  from lcd_jax.eval import runner
+  from lcd_jax.train.loop import train_and_evaluate
+
+  os.makedirs(workdir, exist_ok=True)
+  print(f"demo: 1/3 drawing the world into {workdir}/world_*.png")
+  world_cli.draw(eval_spec, workdir)
+  print(f"demo: 2/3 training the DeconvNet autoencoder on {train_spec} ({steps} steps; rerun resumes)")
+  config = load_config(os.path.join(CONFIGS, "deconvnet_ae.py"),
+                       {"data": train_spec, "split": "all", "num_steps": steps})
+  model_dir = os.path.join(workdir, "model")
+  train_and_evaluate(config, model_dir)
+  model = api.load(model_dir)
+  print(f"demo: 3/3 evaluating on the unseen world {eval_spec}")
+  dataset = load_dataset(eval_spec)
+  methods = {"model": runner.model_method(model)}
+  if detector:
+    methods.update(_detector_methods(model, dataset))
+  methods.update({b: runner.baseline_method(b) for b in baselines})
+  report = runner.evaluate(dataset, methods)
+  written = runner.write_outputs(report, dataset, os.path.join(workdir, "eval.json"))
+  print(runner.format_table(report.summary))
+  print("demo: wrote " + ", ".join(written + [os.path.join(workdir, n) for n in ("world_frames.png", "world_gt.png")]))
+  return report.summary
+
+
+def _detector_methods(model, dataset) -> dict:
+  """The online two-tier detector's row, when the detector package is present."""
+  try:
+    from lcd_jax.detector import evaluation
+  except ImportError:
+    return {}
+  return {"detector": evaluation.detector_method(model)}
