@@ -1,0 +1,627 @@
+"""Classic baselines, each mapping a `Dataset` to a similarity matrix.
+
+Every baseline has `describe(images_NxHxW_uint8) -> D_NxF`, `compare(dq_MxF,
+ddb_NxF) -> S_MxN` (higher = more similar), `similarity(dataset) -> S` (queries x
+database; frames x frames for in-sequence data) and `query_timer(dataset)`,
+which prepares the database and returns `step(i)`: the work of one query
+(descriptor + comparison against the whole database), for `ms_per_query`.
+
+- raw:       pixels, zero-mean, L2-normalised, cosine.
+- patchnorm: SeqSLAM patch normalisation (8x8 patches to zero mean, unit std),
+             compared as SeqSLAM does: S = -mean |a - b| (sum of absolute differences / pixels).
+- hog:       numpy HOG (9 unsigned orientations, 8x8 cells, 2x2 blocks, L2-Hys, as skimage), cosine.
+- seqslam:   OpenSeqSLAM: patchnorm differences, local contrast enhancement along
+             the database, sequence search over a velocity range.
+- bow:       DBoW2-style ORB bag of words, TF-IDF, L1 score.
+
+Images larger than a baseline's pixel budget are area-downsampled first
+(aspect kept); Nordland's 64x32 frames are used as they are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import sys
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
+from lcd_jax.errors import LcdError, require
+
+DEFAULT_BASELINES = ("raw", "patchnorm", "hog", "seqslam")
+ALL_BASELINES = ("raw", "patchnorm", "hog", "seqslam", "bow")
+
+
+# --------------------------------------------------------------------------- helpers
+
+def query_images(dataset: Dataset) -> np.ndarray:
+  """The query images: the traversal for cross-traversal data, the frames themselves otherwise."""
+  return dataset.frames if dataset.queries is None else dataset.queries
+
+
+def fit_pixels(images: np.ndarray, max_pixels: int | None, multiple: int = 1) -> np.ndarray:
+  """Area-downsamples (N, H, W) images to about max_pixels (aspect kept); crops to a multiple of `multiple`."""
+  images = np.asarray(images)
+  h, w = images.shape[1:]
+  if max_pixels is not None and h * w > max_pixels:
+    f = math.sqrt(max_pixels / (h * w))
+    nh, nw = max(multiple, int(round(h * f))), max(multiple, int(round(w * f)))
+    images = np.stack([cv2.resize(im, (nw, nh), interpolation=cv2.INTER_AREA) for im in images])
+    h, w = nh, nw
+  hc, wc = h - h % multiple, w - w % multiple
+  require(hc > 0 and wc > 0, f"images of {h}x{w} pixels are smaller than one {multiple}x{multiple} patch")
+  return images[:, :hc, :wc]
+
+
+def l2_normalise(x_NxF: np.ndarray) -> np.ndarray:
+  n = np.linalg.norm(x_NxF, axis=1, keepdims=True)
+  return x_NxF / np.where(n > 0, n, 1.0)  # an all-zero descriptor stays zero: similarity 0 with everything
+
+
+def _l1_kernel():
+  import jax
+  import jax.numpy as jnp
+
+  @jax.jit
+  def l1(a_CxP, bT_PxN):
+    # Accumulate |a_p - b_p| one pixel at a time over a (C, N) tile: the inner
+    # operation is a vectorised row over the database, and nothing C x N x P is
+    # ever formed (2-5x faster on CPU than a broadcast-and-reduce).
+    def body(p, acc):
+      return acc + jnp.abs(a_CxP[:, p][:, None] - bT_PxN[p][None, :])
+    acc = jnp.zeros((a_CxP.shape[0], bT_PxN.shape[1]), jnp.float32)
+    return jax.lax.fori_loop(0, a_CxP.shape[1], body, acc, unroll=8)
+  return l1
+
+
+_L1 = None
+_L1_MEMO: dict = {}  # the last result: patchnorm and seqslam share one difference matrix
+
+
+def _digest(x: np.ndarray) -> tuple:
+  return x.shape, hashlib.blake2b(np.ascontiguousarray(x).data, digest_size=16).hexdigest()
+
+
+_BT_CACHE: dict = {}
+
+
+def _transposed(b: np.ndarray) -> np.ndarray:
+  """b.T, contiguous; the last one is kept, as per-query timing passes the same database every call."""
+  key = (id(b), b.shape, b.__array_interface__["data"][0])
+  if key not in _BT_CACHE:
+    _BT_CACHE.clear()
+    _BT_CACHE[key] = (b, np.ascontiguousarray(b.T))  # holding b keeps its id from being reused
+  return _BT_CACHE[key][1]
+
+
+def l1_distances(a_MxP: np.ndarray, b_NxP: np.ndarray, chunk: int = 256) -> np.ndarray:
+  """All-pairs sum of absolute differences, (M, N) float32 (XLA on CPU: ~2-4 s for 2682^2 x 2048).
+
+  The last full matrix is memoised (keyed by content) so that patchnorm and
+  seqslam on the same data compute it once; treat the result as read-only.
+  """
+  global _L1
+  if _L1 is None:
+    _L1 = _l1_kernel()
+  a = np.asarray(a_MxP, np.float32)
+  b = np.asarray(b_NxP, np.float32)
+  m = len(a)
+  if m <= 4:  # single queries (timing): no padding, no memo
+    return np.asarray(_L1(a, _transposed(b)))
+  key = (_digest(a), _digest(b))
+  if key in _L1_MEMO:
+    return _L1_MEMO[key]
+  bT = _transposed(b)
+  out = np.empty((m, len(b)), np.float32)
+  for lo in range(0, m, chunk):
+    block = a[lo:lo + chunk]
+    n_rows = len(block)
+    if n_rows < chunk:  # pad so that one compiled shape serves every chunk
+      block = np.concatenate([block, np.zeros((chunk - n_rows, a.shape[1]), np.float32)])
+    out[lo:lo + n_rows] = np.asarray(_L1(block, bT))[:n_rows]
+  out.setflags(write=False)
+  _L1_MEMO.clear()
+  _L1_MEMO[key] = out
+  return out
+
+
+class Baseline:
+  """describe + compare; `similarity` and `query_timer` derive from them."""
+  name = "baseline"
+
+  def describe(self, images: np.ndarray) -> np.ndarray:
+    raise NotImplementedError
+
+  def compare(self, dq_MxF: np.ndarray, ddb_NxF: np.ndarray) -> np.ndarray:
+    raise NotImplementedError
+
+  def similarity(self, dataset: Dataset) -> np.ndarray:
+    db = self.describe(dataset.frames)
+    q = db if dataset.queries is None else self.describe(dataset.queries)
+    return self.compare(q, db).astype(np.float32, copy=False)
+
+  def query_timer(self, dataset: Dataset) -> Callable[[int], object]:
+    db = self.describe(dataset.frames)
+    images = query_images(dataset)
+
+    def step(i: int):
+      return self.compare(self.describe(images[i:i + 1]), db)[0].argmax()
+    return step
+
+
+# --------------------------------------------------------------------------- raw pixels
+
+@dataclasses.dataclass
+class RawPixels(Baseline):
+  """Zero-mean cosine similarity of raw pixels."""
+  max_pixels: int | None = 2048
+  name: str = "raw"
+
+  def describe(self, images):
+    x = fit_pixels(images, self.max_pixels).reshape(len(images), -1).astype(np.float32)
+    return l2_normalise(x - x.mean(axis=1, keepdims=True))
+
+  def compare(self, dq, ddb):
+    return dq @ ddb.T
+
+
+# --------------------------------------------------------------------------- patch normalisation
+
+def patch_normalise(images: np.ndarray, patch: int = 8) -> np.ndarray:
+  """SeqSLAM patch normalisation: each patch x patch block to zero mean, unit std (flat blocks -> 0).
+
+  (N, H, W) -> (N, H', W') float32, H' and W' cropped to multiples of `patch`.
+  OpenSeqSLAM additionally rounds to integers (127 + round(z)); we keep the
+  float values (that rounding only loses information).
+  """
+  x = np.asarray(images, np.float32)
+  n, h, w = x.shape
+  require(h >= patch and w >= patch, f"images of {h}x{w} are smaller than one {patch}x{patch} patch")
+  h, w = h - h % patch, w - w % patch
+  b = x[:, :h, :w].reshape(n, h // patch, patch, w // patch, patch)
+  mean = b.mean(axis=(2, 4), keepdims=True)
+  std = b.std(axis=(2, 4), keepdims=True, ddof=1)  # MATLAB's std, as OpenSeqSLAM
+  z = np.where(std > 1e-6, (b - mean) / np.where(std > 1e-6, std, 1.0), 0.0)
+  return z.reshape(n, h, w).astype(np.float32)
+
+
+@dataclasses.dataclass
+class PatchNorm(Baseline):
+  """Patch-normalised pixels.
+
+  metric="sad" (default, as SeqSLAM): S = -mean |a - b| (sum of absolute
+  differences / pixels). metric="cosine": cosine similarity of the
+  patch-normalised images (better on Nordland: SAD favours images with many
+  flat patches, e.g. tunnels, which sit close to everything).
+  """
+  patch: int = 8
+  max_pixels: int | None = 2048
+  metric: str = "sad"
+  name: str = "patchnorm"
+
+  def __post_init__(self):
+    require(self.metric in ("sad", "cosine"), f"patchnorm metric must be sad or cosine, got {self.metric!r}")
+
+  def describe(self, images):
+    pn = patch_normalise(fit_pixels(images, self.max_pixels, self.patch), self.patch)
+    pn = pn.reshape(len(pn), -1)
+    return l2_normalise(pn) if self.metric == "cosine" else pn
+
+  def compare(self, dq, ddb):
+    if self.metric == "cosine":
+      return dq @ ddb.T
+    return -l1_distances(dq, ddb) / dq.shape[1]
+
+
+# --------------------------------------------------------------------------- HOG
+
+def hog(images: np.ndarray, orientations: int = 9, cell: int = 8, block: int = 2,
+        eps: float = 1e-5) -> np.ndarray:
+  """HOG descriptors (N, F) like skimage.feature.hog(block_norm='L2-Hys'), vectorised.
+
+  Central-difference gradients ([-1, 0, 1], zero on the border), unsigned
+  orientation in [0, 180) hard-binned into `orientations` bins, magnitudes
+  averaged per cell x cell cell, blocks of block x block cells (stride one
+  cell) normalised with L2-Hys (L2, clip at 0.2, L2 again).
+  """
+  x = np.asarray(images, np.float32)
+  n, h, w = x.shape
+  ch, cw = h // cell, w // cell
+  require(ch >= block and cw >= block, f"images of {h}x{w} are too small for {block}x{block} blocks of {cell}px cells")
+  g_row = np.zeros_like(x)
+  g_col = np.zeros_like(x)
+  g_row[:, 1:-1, :] = x[:, 2:, :] - x[:, :-2, :]
+  g_col[:, :, 1:-1] = x[:, :, 2:] - x[:, :, :-2]
+  mag = np.hypot(g_col, g_row)
+  ang = np.rad2deg(np.arctan2(g_row, g_col)) % 180.0
+  bins = np.minimum((ang * (orientations / 180.0)).astype(np.int64), orientations - 1)
+  mag = mag[:, :ch * cell, :cw * cell]
+  bins = bins[:, :ch * cell, :cw * cell]
+  hist = np.zeros((n, ch, cw, orientations), np.float32)
+  cell_r = (np.arange(ch * cell) // cell)[:, None]
+  cell_c = (np.arange(cw * cell) // cell)[None, :]
+  flat = ((np.arange(n)[:, None, None] * ch + cell_r) * cw + cell_c) * orientations + bins
+  hist = np.bincount(flat.ravel(), weights=mag.ravel(), minlength=n * ch * cw * orientations)
+  hist = (hist / (cell * cell)).reshape(n, ch, cw, orientations).astype(np.float32)
+  br, bc = ch - block + 1, cw - block + 1
+  blocks = np.stack([hist[:, r:r + br, c:c + bc] for r in range(block) for c in range(block)], axis=3)
+  blocks = blocks.reshape(n, br, bc, -1)  # per block: (cell_r, cell_c, orientation) order as skimage
+  out = blocks / np.sqrt(np.sum(blocks ** 2, axis=-1, keepdims=True) + eps ** 2)
+  out = np.minimum(out, 0.2)
+  out = out / np.sqrt(np.sum(out ** 2, axis=-1, keepdims=True) + eps ** 2)
+  return out.reshape(n, -1)
+
+
+@dataclasses.dataclass
+class Hog(Baseline):
+  """HOG (9 orientations, 8x8 cells, 2x2 blocks, L2-Hys), cosine similarity."""
+  orientations: int = 9
+  cell: int = 8
+  block: int = 2
+  max_pixels: int | None = 8192
+  name: str = "hog"
+
+  def describe(self, images):
+    return l2_normalise(hog(fit_pixels(images, self.max_pixels), self.orientations, self.cell, self.block))
+
+  def compare(self, dq, ddb):
+    return dq @ ddb.T
+
+
+# --------------------------------------------------------------------------- SeqSLAM
+
+def enhance_contrast(D_MxN: np.ndarray, radius: int = 5) -> np.ndarray:
+  """SeqSLAM's local contrast enhancement along the database axis.
+
+  DD[q, d] = (D[q, d] - mean(D[q, w])) / std(D[q, w]), w = [d - radius, d + radius]
+  clipped to the database (OpenSeqSLAM's R = 10 is radius 5; std as MATLAB, ddof 1).
+  """
+  D = np.asarray(D_MxN, np.float64)
+  m, n = D.shape
+  c1 = np.concatenate([np.zeros((m, 1)), np.cumsum(D, axis=1)], axis=1)
+  c2 = np.concatenate([np.zeros((m, 1)), np.cumsum(D * D, axis=1)], axis=1)
+  d = np.arange(n)
+  lo, hi = np.maximum(d - radius, 0), np.minimum(d + radius + 1, n)
+  cnt = (hi - lo).astype(np.float64)
+  s1, s2 = c1[:, hi] - c1[:, lo], c2[:, hi] - c2[:, lo]
+  mean = s1 / cnt
+  var = np.maximum(s2 - cnt * mean * mean, 0.0) / np.maximum(cnt - 1, 1)
+  std = np.sqrt(var)
+  return ((D - mean) / np.where(std > 1e-9, std, np.inf)).astype(np.float32)
+
+
+def _offset_patterns(steps: np.ndarray, velocities) -> list[np.ndarray]:
+  """Distinct database offsets round(v * k) over the velocity range (duplicates add nothing)."""
+  pats = {tuple(np.floor(v * steps + 0.5).astype(np.int64)) for v in velocities}
+  return [np.asarray(p) for p in sorted(pats)]
+
+
+@dataclasses.dataclass
+class SeqSlam(Baseline):
+  """OpenSeqSLAM-style sequence matching on patch-normalised differences.
+
+  For query q and database frame d, a straight trajectory of `length` query
+  frames (q + k) through database frames d + round(v k), v in `velocities`;
+  cost = mean of the contrast-enhanced differences along it (a trajectory that
+  leaves the database costs inf, as OpenSeqSLAM), minimised over v.
+  causal=True uses k = -(length-1) .. 0 (past queries only: an online system;
+  always so for in-sequence data); causal=False centres the window on q
+  (OpenSeqSLAM; allowed for cross-traversal by PROTOCOL.md). A query without a
+  full trajectory (the first length-1 queries when causal) gets no candidate,
+  as in OpenSeqSLAM; partial=True instead cuts the trajectory to the queries
+  that exist (short trajectories then give overconfident scores).
+  score="cost": S = -min cost. score="ratio": each row is divided by its
+  second-best cost outside +-window/2 of the best (OpenSeqSLAM's match ratio,
+  on costs shifted to be positive), so the row's argmax is unchanged and its
+  max is -(best / second best).
+  """
+  length: int = 10
+  velocities: tuple = (0.8, 0.9, 1.0, 1.1, 1.25)
+  contrast_radius: int = 5
+  patch: int = 8
+  max_pixels: int | None = 2048
+  causal: bool | None = None      # None: causal for in-sequence data, centred for cross-traversal
+  score: str = "cost"             # "cost" | "ratio"
+  ratio_window: int = 10
+  partial: bool = False
+  name: str = "seqslam"
+
+  def __post_init__(self):
+    require(self.score in ("cost", "ratio"), f"seqslam score must be cost or ratio, got {self.score!r}")
+    require(self.length >= 1, f"seqslam length must be >= 1, got {self.length}")
+
+  def _steps(self, dataset: Dataset) -> np.ndarray:
+    causal = self.causal if dataset.protocol != IN_SEQUENCE else True
+    if causal is None:
+      causal = False
+    if causal:
+      return np.arange(-(self.length - 1), 1)
+    return np.arange(self.length) - self.length // 2
+
+  def describe(self, images):
+    return PatchNorm(self.patch, self.max_pixels).describe(images)
+
+  def differences(self, dataset: Dataset) -> np.ndarray:
+    """Contrast-enhanced difference matrix DD (queries x database), shifted to be >= 0."""
+    db = self.describe(dataset.frames)
+    q = db if dataset.queries is None else self.describe(dataset.queries)
+    D = l1_distances(q, db) / db.shape[1]
+    return self._shift(enhance_contrast(D, self.contrast_radius))
+
+  def _shift(self, DD):
+    # z-scores over n samples are bounded by (n - 1) / sqrt(n): a constant shift
+    # that makes every cost positive without looking at the data (OpenSeqSLAM
+    # subtracts the global minimum, which needs the whole run).
+    n = 2 * self.contrast_radius + 1
+    return DD + np.float32((n - 1) / math.sqrt(n))
+
+  def padded(self, DD_MxN: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """DD framed for the sequence search: +inf beside the database (a trajectory
+    that leaves it), 0 above and below the queries (steps that do not exist)."""
+    m, n = DD_MxN.shape
+    o = max(int(np.abs(p).max()) for p in _offset_patterns(steps, self.velocities))
+    lp = int(np.abs(steps).max())
+    P = np.zeros((m + 2 * lp, n + 2 * o), np.float32)
+    P[lp:lp + m] = np.inf
+    P[lp:lp + m, o:o + n] = DD_MxN
+    return P
+
+  def sequence_costs(self, P: np.ndarray, steps: np.ndarray, m: int, rows: np.ndarray | None = None) -> np.ndarray:
+    """min over velocities of the mean DD along each trajectory, for query rows `rows` (default all m).
+
+    P is `padded(DD, steps)`; m the number of queries.
+    """
+    patterns = _offset_patterns(steps, self.velocities)
+    o = max(int(np.abs(p).max()) for p in patterns)
+    lp = int(np.abs(steps).max())
+    n = P.shape[1] - 2 * o
+    rows_idx = np.arange(m) if rows is None else np.asarray(rows)
+    qk = rows_idx[:, None] + steps[None, :]
+    count = ((qk >= 0) & (qk < m)).sum(axis=1).astype(np.float32)[:, None]
+    best = np.full((len(rows_idx), n), np.inf, np.float32)
+    for offsets in patterns:
+      total = np.zeros((len(rows_idx), n), np.float32)
+      for k, off in zip(steps, offsets):
+        src = P[lp + k:lp + k + m] if rows is None else P[lp + k + rows_idx]  # slices, no copy, for all rows
+        total += src[:, o + off:o + off + n]
+      np.minimum(best, total / count, out=best)
+    if not self.partial:
+      best[count[:, 0] < len(steps)] = np.inf  # no full trajectory: no candidate
+    return best
+
+  def _scores(self, cost_RxN: np.ndarray) -> np.ndarray:
+    S = -cost_RxN
+    if self.score == "ratio":
+      j = cost_RxN.argmin(axis=1)
+      n = cost_RxN.shape[1]
+      cols = np.arange(n)[None, :]
+      outside = np.abs(cols - j[:, None]) > self.ratio_window // 2
+      second = np.where(outside, cost_RxN, np.inf).min(axis=1)
+      second = np.where(np.isfinite(second) & (second > 0), second, 1.0)
+      S = S / second[:, None]
+    return S.astype(np.float32)
+
+  def _check(self, dataset: Dataset):
+    require(not (dataset.protocol == IN_SEQUENCE and self.score == "ratio"),
+            "seqslam score=ratio is defined for cross-traversal data only (its second-best match would "
+            "look into the exclusion window); use score=cost")
+
+  def similarity(self, dataset: Dataset) -> np.ndarray:
+    self._check(dataset)
+    return self.match(self.differences(dataset), dataset)
+
+  def match(self, DD_MxN: np.ndarray, dataset: Dataset) -> np.ndarray:
+    """Sequence-matched scores S (queries x database) from a contrast-enhanced difference matrix."""
+    steps = self._steps(dataset)
+    return self._scores(self.sequence_costs(self.padded(DD_MxN, steps), steps, len(DD_MxN)))
+
+  def query_timer(self, dataset: Dataset):
+    # One query: its descriptor, its difference row against the database,
+    # contrast enhancement of that row, and the sequence search that combines it
+    # with the (already enhanced) rows of its neighbours.
+    self._check(dataset)
+    db = self.describe(dataset.frames)
+    images = query_images(dataset)
+    DD = self.differences(dataset)
+    steps = self._steps(dataset)
+    P = self.padded(DD, steps)
+    lp = int(np.abs(steps).max())
+    o = (P.shape[1] - DD.shape[1]) // 2
+
+    def step(i: int):
+      row = l1_distances(self.describe(images[i:i + 1]), db) / db.shape[1]
+      P[lp + i, o:o + DD.shape[1]] = self._shift(enhance_contrast(row, self.contrast_radius))[0]
+      return self._scores(self.sequence_costs(P, steps, len(DD), rows=np.array([i])))[0].argmax()
+    return step
+
+
+# --------------------------------------------------------------------------- bag of words
+
+def _orb_descriptors(images: np.ndarray, orb, scale: int) -> list[np.ndarray]:
+  out = []
+  for im in images:
+    if scale > 1:
+      im = cv2.resize(im, (im.shape[1] * scale, im.shape[0] * scale), interpolation=cv2.INTER_LINEAR)
+    _, d = orb.detectAndCompute(im, None)
+    out.append(np.zeros((0, 32), np.uint8) if d is None else d)
+  return out
+
+
+def _hamming_to_one(packed_NxB8: np.ndarray, centre_B8: np.ndarray) -> np.ndarray:
+  return np.bitwise_count(packed_NxB8 ^ centre_B8[None, :]).sum(axis=1, dtype=np.int64)
+
+
+def assign_words(packed_NxB8: np.ndarray, centres_KxB8: np.ndarray, chunk: int = 16384) -> np.ndarray:
+  """Nearest centre (Hamming) of each packed binary descriptor, (N,) int64."""
+  C = np.unpackbits(centres_KxB8, axis=1).astype(np.float32)
+  c_ones = C.sum(axis=1)
+  out = np.empty(len(packed_NxB8), np.int64)
+  for lo in range(0, len(packed_NxB8), chunk):
+    bits = np.unpackbits(packed_NxB8[lo:lo + chunk], axis=1).astype(np.float32)
+    # Hamming = |a| + |c| - 2 a.c, exact for 0/1 vectors; one BLAS matmul per chunk
+    dist = bits.sum(axis=1)[:, None] + c_ones[None, :] - 2.0 * (bits @ C.T)
+    out[lo:lo + chunk] = dist.argmin(axis=1)
+  return out
+
+
+def hamming_kmedians(packed_NxB8: np.ndarray, k: int, rng: np.random.Generator, iters: int = 8) -> np.ndarray:
+  """Flat k-medians over packed binary descriptors with Hamming distance.
+
+  DBoW2's clustering in one level: k-means++ seeding, then Lloyd iterations
+  whose centroid is the bitwise majority of the members. (N, B/8) uint8 in,
+  (k', B/8) uint8 centres out (k' <= k when there are fewer distinct points).
+  """
+  n = len(packed_NxB8)
+  k = min(k, n)
+  centres = [packed_NxB8[rng.integers(n)]]
+  d_min = _hamming_to_one(packed_NxB8, centres[0]).astype(np.float64)
+  for _ in range(1, k):
+    p = d_min ** 2
+    if p.sum() <= 0:
+      break
+    centres.append(packed_NxB8[rng.choice(n, p=p / p.sum())])
+    d_min = np.minimum(d_min, _hamming_to_one(packed_NxB8, centres[-1]))
+  C = np.asarray(centres, np.uint8)
+  for _ in range(iters):
+    assign = assign_words(packed_NxB8, C)
+    order = np.argsort(assign, kind="stable")
+    used, starts = np.unique(assign[order], return_index=True)
+    bits = np.unpackbits(packed_NxB8[order], axis=1).astype(np.float32)
+    sums = np.add.reduceat(bits, starts, axis=0)
+    counts = np.diff(np.r_[starts, len(order)])[:, None]
+    newC = C.copy()
+    newC[used] = np.packbits(sums * 2 > counts, axis=1)  # bitwise majority (ties -> 0)
+    if np.array_equal(newC, C):
+      break
+    C = newC
+  return C
+
+
+@dataclasses.dataclass
+class BagOfWords(Baseline):
+  """DBoW2-style ORB bag of words with a flat Hamming k-medians vocabulary.
+
+  Frames whose short side is below `min_side` are upscaled (bilinear, integer
+  factor) before ORB, and the FAST threshold is low (5), because ORB finds no
+  keypoints on 32x64 images otherwise (its border is 31 px). The vocabulary is
+  learnt on `vocab_images` (default: the database frames of the evaluated
+  dataset). TF-IDF weights (idf from the vocabulary images), L1-normalised
+  vectors, DBoW2 L1 score s = 1 - 0.5 |v1 - v2|_1 = sum_w min(v1_w, v2_w).
+  Frames with no keypoint get no descriptor: their rows / columns are -inf
+  (no candidate), and a message says how many there were.
+  """
+  vocab_size: int = 500
+  n_features: int = 300
+  fast_threshold: int = 5
+  min_side: int = 128
+  seed: int = 0
+  vocab_images: np.ndarray | None = None
+  max_vocab_descriptors: int = 50_000
+  name: str = "bow"
+  _vocab: np.ndarray | None = dataclasses.field(default=None, repr=False)
+  _idf: np.ndarray | None = dataclasses.field(default=None, repr=False)
+
+  def _orb(self):
+    return cv2.ORB_create(nfeatures=self.n_features, fastThreshold=self.fast_threshold)
+
+  def _scale(self, images):
+    return max(1, math.ceil(self.min_side / min(images.shape[1:])))
+
+  def fit(self, images: np.ndarray) -> "BagOfWords":
+    """Learns the vocabulary and the idf weights on `images`."""
+    rng = np.random.default_rng(self.seed)
+    descs = _orb_descriptors(images, self._orb(), self._scale(images))
+    require(any(len(d) for d in descs),
+            f"bow: ORB found no keypoints on any of the {len(images)} vocabulary images "
+            f"({images.shape[1]}x{images.shape[2]}); raise min_side to upscale them more")
+    allD = np.concatenate(descs)
+    if len(allD) > self.max_vocab_descriptors:
+      allD = allD[rng.choice(len(allD), self.max_vocab_descriptors, replace=False)]
+    self._vocab = hamming_kmedians(allD, self.vocab_size, rng)
+    df = np.zeros(len(self._vocab))
+    for w in self._words(descs):
+      df[np.unique(w)] += 1
+    self._idf = np.log(len(images) / np.maximum(df, 1)).astype(np.float32)
+    return self
+
+  def _words(self, descs: list[np.ndarray]) -> list[np.ndarray]:
+    """Word ids of each image's descriptors (one batched assignment)."""
+    if not any(len(d) for d in descs):
+      return [np.zeros(0, np.int64) for _ in descs]
+    words = assign_words(np.concatenate(descs), self._vocab)
+    return np.split(words, np.cumsum([len(d) for d in descs])[:-1])
+
+  def describe(self, images):
+    if self._vocab is None:
+      raise LcdError("bow: no vocabulary; call fit(images) or use similarity(dataset)")
+    descs = _orb_descriptors(images, self._orb(), self._scale(images))
+    V = np.zeros((len(images), len(self._vocab)), np.float32)
+    for i, w in enumerate(self._words(descs)):
+      if len(w):
+        V[i] = np.bincount(w, minlength=len(self._vocab)) / len(w) * self._idf  # tf * idf
+    s = V.sum(axis=1, keepdims=True)
+    return np.where(s > 0, V / np.where(s > 0, s, 1.0), 0.0).astype(np.float32)
+
+  def compare(self, dq, ddb):
+    # sum_w min(a_w, b_w) == 1 - 0.5 |a - b|_1 for L1-normalised non-negative vectors;
+    # computed over the (few) non-zero words of each query.
+    S = np.zeros((len(dq), len(ddb)), np.float32)
+    for i, v in enumerate(dq):
+      nz = np.flatnonzero(v)
+      if len(nz):
+        S[i] = np.minimum(v[nz][None, :], ddb[:, nz]).sum(axis=1)
+    S[dq.sum(axis=1) == 0] = -np.inf
+    S[:, ddb.sum(axis=1) == 0] = -np.inf
+    return S
+
+  def _ensure_vocab(self, dataset):
+    if self._vocab is None:
+      self.fit(dataset.frames if self.vocab_images is None else self.vocab_images)
+
+  def similarity(self, dataset):
+    self._ensure_vocab(dataset)
+    db = self.describe(dataset.frames)
+    q = db if dataset.queries is None else self.describe(dataset.queries)
+    empty_db, empty_q = int((db.sum(1) == 0).sum()), int((q.sum(1) == 0).sum())
+    n_q = len(q)
+    require(empty_q < n_q and empty_db < len(db),
+            f"{dataset.name}: ORB found no keypoints in any frame ({dataset.image_size[0]}x{dataset.image_size[1]}); "
+            "the bow baseline needs larger images (raise min_side)")
+    if empty_db or (dataset.queries is not None and empty_q):
+      print(f"bow: ORB found no keypoints in {empty_db}/{len(db)} database frames"
+            + (f" and {empty_q}/{n_q} query frames" if dataset.queries is not None else "")
+            + " (dark or textureless); they get no match", file=sys.stderr)
+    return self.compare(q, db)
+
+  def query_timer(self, dataset):
+    self._ensure_vocab(dataset)
+    return super().query_timer(dataset)
+
+
+# --------------------------------------------------------------------------- registry
+
+def make_baseline(name: str, **kwargs) -> Baseline:
+  """A baseline by name (raw, patchnorm, hog, seqslam, bow)."""
+  classes = {"raw": RawPixels, "patchnorm": PatchNorm, "hog": Hog, "seqslam": SeqSlam, "bow": BagOfWords}
+  require(name in classes, f"unknown baseline {name!r}; choose from {', '.join(ALL_BASELINES)}")
+  return classes[name](**kwargs)
+
+
+def parse_baselines(text: str | None) -> list[str]:
+  """'raw,hog' -> ['raw', 'hog']; '' or 'none' -> []; 'all' -> every baseline."""
+  if text is None:
+    return []
+  text = text.strip()
+  if text in ("", "none"):
+    return []
+  if text == "all":
+    return list(ALL_BASELINES)
+  names = [t.strip() for t in text.split(",") if t.strip()]
+  for n in names:
+    require(n in ALL_BASELINES, f"--baselines: unknown baseline {n!r}; choose from {', '.join(ALL_BASELINES)}")
+  require(len(set(names)) == len(names), f"--baselines: {text!r} names a baseline twice")
+  return names

@@ -1,0 +1,171 @@
+"""`evaluate(dataset, methods)`: similarity -> PROTOCOL.md metrics -> one row per method.
+
+The CLI (`lcd eval`), the demo and the sweep runner all call this.
+A method is a `Method` (similarity function + optional per-query timer) or a
+plain callable `similarity_fn(dataset) -> S`, whose row then has
+`ms_per_query = None` (not measured).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from typing import Callable
+
+import numpy as np
+
+from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
+from lcd_jax.errors import require
+from lcd_jax.eval import baselines as baselines_lib
+from lcd_jax.eval import protocol
+
+DEFAULT_TIMING_QUERIES = 200
+PLOT_MAX_SIDE = 800  # similarity matrices are kept for plots at most this many pixels a side
+
+
+@dataclasses.dataclass
+class Method:
+  name: str
+  similarity: Callable[[Dataset], np.ndarray]
+  # query_timer(dataset) prepares the database and returns step(i): one query's
+  # descriptor + search; None when the method cannot be timed per query.
+  query_timer: Callable[[Dataset], Callable[[int], object]] | None = None
+
+
+def baseline_method(name: str, **kwargs) -> Method:
+  b = baselines_lib.make_baseline(name, **kwargs)
+  return Method(name, b.similarity, b.query_timer)
+
+
+def model_method(model, name: str = "model", batch_size: int = 256) -> Method:
+  """A trained model (`lcd_jax.api.Model`): S = model.similarity(describe(queries), describe(db))."""
+
+  def similarity(ds: Dataset) -> np.ndarray:
+    z_db = model.describe(ds.frames, batch_size=batch_size)
+    z_q = z_db if ds.queries is None else model.describe(ds.queries, batch_size=batch_size)
+    return np.asarray(model.similarity(z_q, z_db), np.float32)
+
+  def query_timer(ds: Dataset):
+    z_db = model.describe(ds.frames, batch_size=batch_size)
+    images = baselines_lib.query_images(ds)
+
+    def step(i: int):  # batch 1: encode one image, compare with the whole database
+      z = model.describe(images[i:i + 1], batch_size=1)
+      return np.asarray(model.similarity(z, z_db))[0].argmax()
+    return step
+
+  return Method(name, similarity, query_timer)
+
+
+def as_method(name: str, m) -> Method:
+  if isinstance(m, Method):
+    return m if m.name == name else dataclasses.replace(m, name=name)
+  require(callable(m), f"method {name!r} must be a Method or a callable similarity_fn(dataset) -> S")
+  return Method(name, m, None)
+
+
+def time_per_query(step: Callable[[int], object], n_queries: int, sample: int | None = DEFAULT_TIMING_QUERIES,
+                   warmup: int = 2) -> float:
+  """Median wall time (ms) of step(i), after `warmup` untimed calls (compilation).
+
+  sample: how many queries, evenly spaced over the sequence (None or 0: all).
+  """
+  idx = np.arange(n_queries)
+  if sample and sample < n_queries:
+    idx = np.unique(np.linspace(0, n_queries - 1, sample).round().astype(int))
+  for i in idx[:warmup]:
+    step(int(i))
+  times = []
+  for i in idx:
+    t0 = time.perf_counter()
+    step(int(i))
+    times.append(time.perf_counter() - t0)
+  return float(np.median(times) * 1000.0)
+
+
+def _downsample_for_plot(S: np.ndarray, exclude: int | None = None, max_side: int = PLOT_MAX_SIDE) -> np.ndarray:
+  """Block-max downsampling (thin diagonals stay visible); with `exclude`, entries a query may not
+  use (j > i - exclude, in-sequence) are blanked (NaN)."""
+  m, n = S.shape
+  f = max(1, int(np.ceil(max(m, n) / max_side)))
+  mb, nb = m // f, n // f
+  out = np.empty((mb, nb), np.float32)
+  cols = np.arange(nb * f)[None, :]
+  for r in range(mb):
+    block = np.array(S[r * f:(r + 1) * f, :nb * f], np.float32)
+    if exclude is not None:
+      rows = np.arange(r * f, (r + 1) * f)[:, None]
+      block[cols > rows - exclude] = -np.inf
+    out[r] = block.reshape(f, nb, f).max(axis=(0, 2))
+  return np.where(np.isfinite(out), out, np.nan)
+
+
+@dataclasses.dataclass
+class EvalReport:
+  summary: dict                     # exactly PROTOCOL.md's JSON
+  metrics: dict[str, dict]          # per method: evaluate_similarity's output (PR curve, candidates, ...)
+  similarity_preview: dict[str, np.ndarray]  # per method: S downsampled for plots
+
+
+def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tolerance: int | None = None,
+             timing_queries: int | None = DEFAULT_TIMING_QUERIES, timing: bool = True,
+             verbose: bool = True) -> EvalReport:
+  """Evaluates every method on `dataset` per PROTOCOL.md.
+
+  methods: {name: Method | similarity_fn}. exclude / tolerance override the
+  dataset's (in-sequence only). timing_queries: queries timed for
+  ms_per_query (evenly spaced; None or 0: all); timing=False skips timing.
+  """
+  require(len(methods) > 0, "nothing to evaluate: name --baselines and/or a --workdir")
+  require(dataset.gt is not None,
+          f"{dataset.name}: no ground truth, so nothing can be scored; pass gt=FILE in the dataset spec")
+  rows, metrics, previews = [], {}, {}
+  n_q = len(baselines_lib.query_images(dataset))
+  for name, m in methods.items():
+    method = as_method(name, m)
+    t0 = time.perf_counter()
+    S = method.similarity(dataset)
+    res = protocol.evaluate_similarity(S, dataset, exclude=exclude, tolerance=tolerance)
+    ms = None
+    if timing and method.query_timer is not None:
+      ms = time_per_query(method.query_timer(dataset), n_q, timing_queries)
+    if verbose:
+      print(f"eval: {name}: R@1 {res['r_at_1']:.4f}  ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    rows.append({"method": name, "r_at_1": round(res["r_at_1"], 6), "r_at_100p": round(res["r_at_100p"], 6),
+                 "ap": round(res["ap"], 6), "n_queries": int(res["n_queries"]),
+                 "ms_per_query": None if ms is None else round(ms, 4)})
+    metrics[name] = res
+    previews[name] = _downsample_for_plot(S, res["exclude"] if dataset.protocol == IN_SEQUENCE else None)
+    del S
+  summary = {"dataset": dataset.name, "protocol": dataset.protocol, "n_frames": int(dataset.n_frames),
+             "rows": rows}
+  if any(r["n_queries"] == 0 for r in rows):
+    print(f"eval: warning: {dataset.name} has no query with a ground-truth match: recall-based "
+          "metrics are 0 by convention", file=sys.stderr)
+  return EvalReport(summary, metrics, previews)
+
+
+def format_table(summary: dict) -> str:
+  """The result rows as a fixed-width text table."""
+  head = f"{'method':<14} {'R@1':>7} {'R@100P':>7} {'AP':>7} {'n_queries':>9} {'ms/query':>9}"
+  lines = [f"{summary['dataset']}  ({summary['protocol']}, {summary['n_frames']} frames)", head, "-" * len(head)]
+  for r in summary["rows"]:
+    ms = "-" if r["ms_per_query"] is None else f"{r['ms_per_query']:.3f}"
+    lines.append(f"{r['method']:<14} {r['r_at_1']:>7.4f} {r['r_at_100p']:>7.4f} {r['ap']:>7.4f} "
+                 f"{r['n_queries']:>9d} {ms:>9}")
+  return "\n".join(lines)
+
+
+def write_outputs(report: EvalReport, dataset: Dataset, json_path: str) -> list[str]:
+  """Writes JSON (atomically) and, beside it, <stem>_pr.png and <stem>_similarity.png."""
+  import os
+
+  from lcd_jax import io_utils
+  from lcd_jax.eval import plots
+  stem = os.path.splitext(json_path)[0]
+  io_utils.atomic_write_json(json_path, report.summary)
+  pr, sim = stem + "_pr.png", stem + "_similarity.png"
+  io_utils.save_figure(plots.pr_curves(report), pr)
+  io_utils.save_figure(plots.similarity_matrices(report, dataset), sim)
+  return [json_path, pr, sim]
