@@ -1,5 +1,6 @@
 """Dataset specs: one parser, one-line errors."""
 
+import os
 import subprocess
 import sys
 
@@ -67,13 +68,15 @@ def test_nordland_cross_traversal():
   np.testing.assert_array_equal(val.frames[0], ds.frames[round(2682 * 0.8)])
 
 
-def test_cli_prints_one_line_error_without_traceback():
+def test_cli_prints_one_line_error_without_traceback(tmp_path):
+  workdir = str(tmp_path / "never")
   out = subprocess.run([sys.executable, "-m", "lcd_jax.cli", "train", "--config", "configs/deconvnet_ae.py",
-                        "--workdir", "/tmp/never", "--config.data=npz:/no/such.npz"],
+                        "--workdir", workdir, "--config.data=npz:/no/such.npz"],
                        cwd=REPO, capture_output=True, text=True)
   assert out.returncode == 2
   assert out.stderr.strip().startswith("lcd train: error: /no/such.npz: file not found")
   assert "Traceback" not in out.stderr
+  assert not os.path.exists(workdir)  # bad data leaves no half-made workdir
   out = subprocess.run([sys.executable, "-m", "lcd_jax.cli", "train", "--config", "configs/deconvnet_ae.py",
-                        "--workdir", "/tmp/never", "--config.no_such_field=1"], cwd=REPO, capture_output=True, text=True)
+                        "--workdir", workdir, "--config.no_such_field=1"], cwd=REPO, capture_output=True, text=True)
   assert out.returncode == 2 and "no field 'no_such_field'" in out.stderr

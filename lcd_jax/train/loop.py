@@ -53,6 +53,7 @@ def abstract_state(config) -> TrainState:
 
 
 def _check_config(workdir: str, config) -> None:
+  """Refuses to resume a workdir that holds another config."""
   path = os.path.join(workdir, "config.json")
   current = placeholder_free(config)
   if os.path.exists(path):
@@ -65,7 +66,6 @@ def _check_config(workdir: str, config) -> None:
       changed = sorted(k for k in set(previous) | set(current) if previous.get(k) != current.get(k))
       raise LcdError(f"{path}: this workdir holds a run with a different config (fields {', '.join(changed)}); "
                      "use a new --workdir, or repeat the original overrides to resume")
-  atomic_write_json(path, current)
 
 
 def _rewind_metrics(path: str, step: int) -> None:
@@ -84,10 +84,11 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
   stop_at_step: stop (checkpointed, as if interrupted) after this step; the
   same call without it later finishes the run with identical parameters.
   """
-  os.makedirs(workdir, exist_ok=True)
   _check_config(workdir, config)
   task = tasks.get(config.task)
-  data = task.prepare(config)
+  data = task.prepare(config)  # before anything is written: bad data leaves no half-made workdir
+  os.makedirs(workdir, exist_ok=True)
+  atomic_write_json(os.path.join(workdir, "config.json"), placeholder_free(config))
   module = task.build_model(config)
   require(config.batch_size % jax.device_count() == 0,
           f"--config.batch_size={config.batch_size} must be divisible by the {jax.device_count()} devices")
