@@ -1,0 +1,32 @@
+"""The online loop detector (seed 001's two-tier pipeline); the defaults live in
+`lcd_jax/detector/config.py` so that an installed package has them too.
+
+lcd detect --workdir runs/ae --dataset synthetic:frames=2000,seed=1 --out loops.csv \
+    [--config configs/detector.py] [--config.top_k=8] [--alpha 0.9 --beta 0.9 --gamma 0.9]
+
+Fields (all similarities are cosines of L2-normalised features, in [-1, 1]):
+  mode            two_tier (Data(H) ranges, then Data(L)) | single (Data(L) over every frame)
+  alpha           Data(H) gate: key frames at least this similar open their frame ranges
+  beta            key-frame rule: a frame less similar than beta to the reference frame is a key frame
+  gamma           Data(L) gate: the best frame of the open ranges is a loop when at least this similar
+  exclude         exclusion window (frames); `lcd detect` uses the dataset's window when it has one
+  top_k           key frames fetched from Data(H) per query
+  range_margin    frames added on both sides of a key frame's range
+  consistency     k: consecutive agreeing candidates needed before a loop is reported (1 = off)
+  consistency_tol frames: consecutive matches agree when |j_t - j_(t-1)| <= tol
+  data_h          high (seed 001: the pre-bottleneck maps) | low (ablation: the Data(L) descriptor)
+  keyframe_feature low | high: the descriptor compared with beta
+  center          mean: features centred on a mean feature (calibrate() or the first center_frames) | none
+  index           exact | faiss (Data(H) and single-stage Data(L) search, lcd_jax.index)
+  mask, fill      none | motion | segmenter:WORKDIR; masked pixels filled with mean | inpaint
+  motion.*        motion-mask knobs (ego-motion model, residual threshold, working scale, ...)
+  geometric.*     ORB + RANSAC verification (enabled, required, n_features, ratio, ...)
+"""
+
+import ml_collections
+
+from lcd_jax.detector.config import default_config
+
+
+def get_config() -> ml_collections.ConfigDict:
+  return default_config()

@@ -1,0 +1,244 @@
+"""lcd detect --workdir DIR (--dataset SPEC | --images FOLDER) --out loops.csv [--json METRICS]
+           [--alpha A --beta B --gamma G] [--mask none|segmenter:DIR|motion] [--save-map FILE] [--load-map FILE]
+           [--sweep configs/detector_sweep.py]
+
+Streams a sequence through the online two-tier loop detector (seed 001) built
+on the model of a `lcd train` workdir (autoencoder or Siamese). Writes the
+reported loops as CSV rows `query,match,score,verified` (frame ids; verified is
+1 / 0 with --geometric, empty otherwise). With ground truth, --json writes
+PROTOCOL.md's metrics (method `detector`). Cross-traversal data (Nordland):
+the database traversal is streamed into the map, then each query frame is
+looked up; rows then read `query` = query frame, `match` = database frame.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import sys
+
+from lcd_jax.errors import require
+
+ACCEPTS_OVERRIDES = True   # --config.FIELD=VALUE overrides detector config fields
+
+
+def add_arguments(p):
+  p.add_argument("--workdir", required=True, help="a `lcd train` workdir (autoencoder or siamese)")
+  src = p.add_mutually_exclusive_group(required=True)
+  src.add_argument("--dataset", help="a dataset spec, e.g. synthetic:frames=2000,seed=1 or nordland:PATH,split=val")
+  src.add_argument("--images", help="a folder of frames (natural sort order), no ground truth")
+  p.add_argument("--out", help="CSV of reported loops (query,match,score,verified); with --sweep: markdown tables")
+  p.add_argument("--json", dest="json_path", help="write PROTOCOL.md metrics here (needs ground truth)")
+  p.add_argument("--config", help="detector config file with get_config() (default: configs/detector.py defaults)")
+  p.add_argument("--alpha", type=float, help="Data(H) threshold (key-frame ranges)")
+  p.add_argument("--beta", type=float, help="key-frame threshold (similarity to the reference frame)")
+  p.add_argument("--gamma", type=float, help="Data(L) threshold (loop acceptance)")
+  p.add_argument("--exclude", type=int, help="exclusion window in frames (default: the dataset's, else the config's)")
+  p.add_argument("--consistency", type=int, help="k consecutive agreeing detections before a loop is reported")
+  p.add_argument("--mode", choices=("two_tier", "single"), help="two_tier (seed 001) or single-stage Data(L) search")
+  p.add_argument("--mask", help="dynamic-object masking: none | motion | segmenter:WORKDIR")
+  p.add_argument("--fill", choices=("mean", "inpaint"), help="how masked pixels are filled")
+  p.add_argument("--geometric", action="store_true", help="verify loops with ORB + RANSAC fundamental matrix")
+  p.add_argument("--calibrate", default="train",
+                 help="frames for the feature centring mean: train (the model's training data, default), "
+                      "none (the stream's first frames), or a dataset spec")
+  p.add_argument("--save-map", help="save the map (atomically) here at the end")
+  p.add_argument("--load-map", help="resume from a saved map (frames continue its stream)")
+  p.add_argument("--sweep", help="a sweep config (get_sweep() -> alpha/gamma points): print seed 001's Table I")
+  p.add_argument("--ablate-masks",
+                 help="comma-separated maskers (none, motion, segmenter:DIR, labels = the dataset's GT labels): "
+                      "print the masking ablation table")
+  p.add_argument("--batch", action="store_true",
+                 help="encode all frames in batches first (faster; ms_per_query then excludes encoding)")
+  p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+  p.epilog = "Any --config.FIELD=VALUE overrides a detector config field, e.g. --config.top_k=8."
+
+
+def _config(args):
+  from lcd_jax.config_utils import apply_overrides, load_config
+  from lcd_jax.detector.config import default_config
+  config = load_config(args.config, args.overrides) if args.config else apply_overrides(default_config(),
+                                                                                         args.overrides)
+  for name in ("alpha", "beta", "gamma", "consistency", "mode", "mask", "fill"):
+    v = getattr(args, name)
+    if v is not None:
+      config[name] = type(config[name])(v)
+  if args.geometric:
+    config.geometric.enabled = True
+  return config
+
+
+def _cli_overrides(args) -> dict:
+  """The thresholds given on the command line (applied to a loaded map's config)."""
+  out = {k: getattr(args, k) for k in ("alpha", "beta", "gamma", "consistency", "mask", "fill")
+         if getattr(args, k) is not None}
+  if args.exclude is not None:
+    out["exclude"] = args.exclude
+  if args.geometric:
+    out["geometric.enabled"] = True
+  return out
+
+
+def _exclude(args, dataset, config) -> int:
+  if args.exclude is not None:
+    require(args.exclude >= 1, f"--exclude {args.exclude}: the exclusion window must be >= 1 frame")
+    return int(args.exclude)
+  return int(dataset.exclude) if dataset.exclude > 0 else int(config.exclude)
+
+
+def _write_csv(path: str, rows) -> None:
+  from lcd_jax.io_utils import atomic_write_text
+  buf = io.StringIO()
+  w = csv.writer(buf, lineterminator="\n")
+  w.writerow(["query", "match", "score", "verified"])
+  for q, m, s, v in rows:
+    w.writerow([int(q), int(m), f"{float(s):.6f}", "" if v is None or v < 0 else int(v)])
+  atomic_write_text(path, buf.getvalue())
+
+
+def run(args) -> int:
+  from lcd_jax.api import load
+  from lcd_jax.data.dataset import CROSS_TRAVERSAL
+  from lcd_jax.data.specs import load_dataset
+  from lcd_jax.detector.detector import LoopDetector
+  from lcd_jax.io_utils import atomic_write_json
+
+  require(args.out or args.sweep or args.json_path or args.save_map,
+          "nothing to write: pass --out loops.csv (and/or --json, --save-map, --sweep)")
+  model = load(args.workdir)
+  spec = args.dataset if args.dataset else f"folder:{args.images}"
+  dataset = load_dataset(spec)
+  cross = dataset.protocol == CROSS_TRAVERSAL
+  config = _config(args)
+  progress = not args.no_progress
+
+  if args.sweep:
+    return _run_sweep(args, model, dataset, config, progress)
+  if args.ablate_masks:
+    return _run_ablation(args, model, dataset, config, progress)
+
+  if not cross:
+    config.exclude = _exclude(args, dataset, config)
+  if args.load_map:
+    det = LoopDetector.load(args.load_map, model, config_overrides=_cli_overrides(args) or None)
+  else:
+    det = LoopDetector(config, model)
+    if det.config.center == "mean":
+      from lcd_jax.detector.evaluate import calibration_frames
+      frames = calibration_frames(model, args.calibrate)
+      if frames is not None:
+        det.calibrate(frames)
+
+  metrics = None
+  if len(det) == 0:
+    from lcd_jax.detector.evaluate import evaluate_result, process_sequence
+    r = process_sequence(det, dataset.frames, dataset.queries if cross else None, online=not args.batch,
+                         progress=progress)
+    rows = [(i, r.candidates[i], r.scores[i], r.verified[i]) for i in range(len(r.candidates)) if r.candidates[i] >= 0]
+    if dataset.gt is not None:
+      metrics = evaluate_result(r, dataset, exclude=int(det.config.exclude))
+  else:
+    rows = _resume(det, dataset, cross, progress)
+    if args.json_path:
+      print("lcd detect: note: metrics are skipped when resuming a map (--load-map): the ground truth of "
+            "this dataset does not cover the frames already in the map", file=sys.stderr)
+
+  if args.out:
+    _write_csv(args.out, rows)
+  if args.save_map:
+    det.save(args.save_map)
+  summary = {"frames": len(dataset.frames), "map_frames": len(det), "key_frames": det.n_keyframes,
+             "loops": len(rows)}
+  if args.json_path:
+    require(dataset.gt is not None or args.load_map,
+            f"{spec}: no ground truth, so --json has nothing to score; pass a dataset with ground truth")
+    if metrics is not None:
+      row = {"method": "detector", **{k: metrics[k] for k in ("r_at_1", "r_at_100p", "ap", "n_queries")},
+             "ms_per_query": metrics["ms_per_query"],
+             **{k: metrics[k] for k in ("accuracy", "precision", "recall", "n_declared", "ungated_ap",
+                                        "ungated_r_at_1", "ungated_r_at_100p", "n_keyframes")},
+             "alpha": float(det.config.alpha), "beta": float(det.config.beta), "gamma": float(det.config.gamma),
+             "exclude": int(metrics["exclude"]), "mode": str(det.config.mode), "mask": str(det.config.mask),
+             "timing": "batch" if args.batch else "online"}
+      atomic_write_json(args.json_path, {"dataset": spec, "protocol": dataset.protocol,
+                                         "n_frames": int(metrics["n_frames"]), "rows": [row]})
+      summary.update({k: metrics[k] for k in ("r_at_1", "r_at_100p", "ap", "accuracy", "ms_per_query")})
+  print(json.dumps(summary))
+  return 0
+
+
+def _resume(det, dataset, cross: bool, progress: bool):
+  """Streams into a loaded map: in-sequence frames continue the map's frame ids; cross-traversal
+  data only queries (the loaded map is the database)."""
+  from tqdm import tqdm
+  rows = []
+  if cross:
+    det.masker.reset()
+    for i, frame in enumerate(tqdm(dataset.queries, desc="detect", unit="frame", disable=not progress)):
+      d = det.query(frame)
+      if d is not None:
+        rows.append((i, d.match, d.score, -1 if d.verified is None else int(d.verified)))
+    return rows
+  t0 = int(det.frame_ids[-1]) + 1
+  for i, frame in enumerate(tqdm(dataset.frames, desc="detect", unit="frame", disable=not progress)):
+    d = det.add(frame, t0 + i)
+    if d is not None:
+      rows.append((d.query, d.match, d.score, -1 if d.verified is None else int(d.verified)))
+  return rows
+
+
+def _run_sweep(args, model, dataset, config, progress) -> int:
+  from lcd_jax.config_utils import load_module
+  from lcd_jax.detector.sweep import markdown_tables, run_sweep
+  from lcd_jax.io_utils import atomic_write_json, atomic_write_text
+  module = load_module(args.sweep)
+  require(hasattr(module, "get_sweep"), f"{args.sweep}: a sweep config must define get_sweep()")
+  if args.config is None:
+    config = _config(argparse_copy(args, config=args.sweep))
+  from lcd_jax.detector.evaluate import calibration_frames
+  points = module.get_sweep()
+  calib = calibration_frames(model, args.calibrate) if config.center == "mean" else None
+  result = run_sweep(model, dataset, config, points, exclude=args.exclude, calibration=calib, progress=progress)
+  text = markdown_tables(result, title=f"{args.dataset or args.images} ({os.path.basename(args.workdir.rstrip('/'))})")
+  print(text)
+  if args.out:
+    atomic_write_text(args.out, text)
+  if args.json_path:
+    atomic_write_json(args.json_path, result)
+  return 0
+
+
+def _run_ablation(args, model, dataset, config, progress) -> int:
+  from lcd_jax.detector import masking
+  from lcd_jax.detector.evaluate import calibration_frames
+  from lcd_jax.detector.sweep import ablation_table, masking_ablation
+  from lcd_jax.io_utils import atomic_write_json, atomic_write_text
+  maskers = {}
+  for spec in [s.strip() for s in args.ablate_masks.split(",") if s.strip()]:
+    if spec == "labels":
+      labels = dataset.extras.get("labels")
+      require(labels is not None, f"{dataset.name}: --ablate-masks labels needs a dataset with labels (synthetic:)")
+      maskers[spec] = masking.LabelMasker(labels)
+    else:
+      m = config.motion
+      maskers[spec] = masking.make_masker(spec, model=m.model, threshold=m.threshold, scale=m.scale,
+                                          dilate=m.dilate, min_area=m.min_area)
+  calib = calibration_frames(model, args.calibrate)
+  result = masking_ablation(model, dataset, config, maskers, exclude=args.exclude, calibration=calib,
+                            progress=progress)
+  text = ablation_table(result, title=f"{args.dataset} ({os.path.basename(args.workdir.rstrip('/'))})")
+  print(text)
+  if args.out:
+    atomic_write_text(args.out, text)
+  if args.json_path:
+    atomic_write_json(args.json_path, result)
+  return 0
+
+
+def argparse_copy(args, **changes):
+  import argparse
+  d = dict(vars(args))
+  d.update(changes)
+  return argparse.Namespace(**d)

@@ -1,0 +1,18 @@
+"""The online two-tier loop detector (seed 001): key frames, Data(H) / Data(L),
+temporal consistency, geometric verification, dynamic-object masking, map save / load.
+
+    import lcd_jax
+    det = lcd_jax.LoopDetector(None, lcd_jax.load("runs/ae"))   # defaults: configs/detector.py
+    for t, frame in enumerate(stream):
+      loop = det.add(frame, t)          # Detection(query, match, score, verified) or None
+    det.save("map.npz")                 # atomic; LoopDetector.load("map.npz", model) resumes
+"""
+
+from lcd_jax.detector.config import default_config
+from lcd_jax.detector.detector import Detection, Lookup, LoopDetector
+from lcd_jax.detector.evaluate import evaluate_result, process_sequence, run_sequence, single_stage
+from lcd_jax.detector.latency import measure_latency
+from lcd_jax.detector.mapstore import load_map, save_map
+
+__all__ = ["LoopDetector", "Detection", "Lookup", "default_config", "run_sequence", "process_sequence",
+           "evaluate_result", "single_stage", "measure_latency", "save_map", "load_map"]

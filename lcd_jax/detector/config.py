@@ -1,0 +1,50 @@
+"""Default configuration of the online loop detector (`configs/detector.py` returns it).
+
+Kept inside the package so that `LoopDetector(None, model)` and `lcd detect`
+work from an installed wheel too; every field is typed and set.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+
+def default_config() -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  # Two-tier pipeline (seed 001). Scores are cosine similarities of the model's
+  # L2-normalised features, so every threshold lives in [-1, 1].
+  c.mode = "two_tier"          # two_tier: Data(H) ranges, then Data(L) | single: Data(L) over every frame
+  c.alpha = 0.3                # Data(H): a key frame whose high-dim similarity >= alpha opens its frame range
+  c.beta = 0.6                 # key frames: a frame whose similarity to the reference frame < beta is a new key frame
+  c.gamma = 0.4                # Data(L): a frame of an open range with low-dim similarity >= gamma is a loop
+  c.exclude = 50               # exclusion window: query i may match only frames j <= i - exclude
+  c.top_k = 4                  # key frames fetched from Data(H) per query (those >= alpha open ranges)
+  c.range_margin = 2           # frames added on both sides of a key frame's range
+  c.consistency = 2            # k: report a loop once k consecutive queries agree (1 = off)
+  c.consistency_tol = 4        # frames: consecutive matches agree when |j_t - j_(t-1)| <= tol
+  c.data_h = "high"            # features of Data(H): high (pre-bottleneck maps, seed 001) | low (ablation)
+  c.keyframe_feature = "low"   # descriptor compared with beta: low | high
+  c.center = "mean"            # mean: centre features on a mean feature (calibrate() or warm-up) | none
+  c.center_frames = 50         # warm-up frames that give the mean when calibrate() was not called
+  c.index = "exact"            # Data(H) / Data(L) search backend: exact | faiss
+
+  # Dynamic-object masking before encoding (seed 001's preprocessing).
+  c.mask = "none"              # none | motion | segmenter:WORKDIR
+  c.fill = "mean"              # how masked pixels are filled: mean | inpaint
+  c.motion = ml_collections.ConfigDict()
+  c.motion.model = "fundamental"   # ego-motion fitted to the flow: fundamental | homography | affine
+  c.motion.threshold = 1.5         # residual flow (working pixels) above which a pixel is dynamic
+  c.motion.scale = 0.5             # flow computed at this fraction of the image size
+  c.motion.dilate = 2
+  c.motion.min_area = 12
+
+  # Optional geometric verification of reported loops (ORB + RANSAC fundamental matrix).
+  c.geometric = ml_collections.ConfigDict()
+  c.geometric.enabled = False
+  c.geometric.required = False     # drop loops that fail the check (else report them with verified=False)
+  c.geometric.n_features = 500
+  c.geometric.ratio = 0.8          # Lowe ratio test
+  c.geometric.ransac_threshold = 2.0
+  c.geometric.min_inliers = 12
+  c.geometric.min_height = 192     # small frames are upscaled to this height before ORB
+  return c

@@ -1,0 +1,414 @@
+"""The online two-tier loop detector of seed 001, for a live stream of frames.
+
+Per frame (`add`): mask dynamic objects and fill them, encode to a
+low-dimensional descriptor (Data(L), every frame) and high-dimensional
+pre-bottleneck maps (Data(H), key frames only), then
+
+1. Data(H): search the key frames older than the exclusion window; every key
+   frame with similarity >= alpha opens its frame range (the frames it stands
+   for: from itself to the next key frame, plus `range_margin` each side);
+2. Data(L): compare the query's descriptor with the frames of the open ranges;
+   the best one is a loop candidate when its similarity >= gamma;
+3. temporal consistency: report a loop only when k consecutive queries had
+   candidates whose matches agree (|j_t - j_(t-1)| <= consistency_tol);
+4. optional geometric verification (ORB + RANSAC fundamental matrix);
+5. key-frame selection: the first frame is a key frame, the next one the
+   reference frame; a later frame whose similarity to the reference falls below
+   beta becomes a key frame and the frame after it the new reference.
+
+Descriptor scale. Our encoders' raw features share a large common component:
+the cosine of two unrelated world frames is ~0.98, so seed 001's thresholds
+(beta = 0.6, alpha ~ 0.8, gamma ~ 0.95) would be meaningless on them. With
+`config.center = "mean"` (default) every feature is centred on a mean feature
+and re-normalised before it is stored or compared; unrelated frames then score
+around 0 and consecutive frames ~0.6-0.8, the range the paper's thresholds live
+in. The mean comes from `calibrate(frames)` (e.g. the model's training frames,
+which `lcd detect` uses by default) or, without calibration, from the first
+`center_frames` frames of the stream: those are held back until the mean is
+known (never longer than the exclusion window, so no query waits).
+
+Cross-traversal use (e.g. Nordland summer -> winter): `insert` the database
+traversal (map only, no queries), then `query` each frame of the other
+traversal (lookup only, no exclusion window: the traversals are different
+times; the map is not changed). Temporal consistency still applies, since the
+queries form a sequence of their own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from lcd_jax.detector.encoder import FeatureEncoder
+from lcd_jax.detector import masking
+from lcd_jax.errors import require
+
+
+@dataclasses.dataclass(frozen=True)
+class Detection:
+  """A reported loop: frame `query` revisits frame `match` (frame ids `t`).
+
+  score: Data(L) similarity of the pair; verified: the geometric check's
+  verdict, or None when geometric verification is off.
+  """
+  query: int
+  match: int
+  score: float
+  verified: bool | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Lookup:
+  """Everything one query found (for evaluation): the best Data(L) match of the
+  open ranges before gamma (`match` = frame index, -1 if no range opened), its
+  score, how many key frames passed alpha, and the reported detection."""
+  match: int
+  score: float
+  n_ranges: int
+  detection: Detection | None
+
+
+class _Buffer:
+  """A growable (N, D) float32 array (amortised doubling: O(1) appends)."""
+
+  def __init__(self, dim: int, dtype=np.float32, capacity: int = 1024):
+    self._a = np.zeros((capacity, dim) if dim else (capacity,), dtype)
+    self.n = 0
+
+  def append(self, row) -> None:
+    if self.n == len(self._a):
+      self._a = np.concatenate([self._a, np.zeros_like(self._a)])
+    self._a[self.n] = row
+    self.n += 1
+
+  def extend(self, rows) -> None:
+    rows = np.asarray(rows, self._a.dtype)
+    need = self.n + len(rows)
+    if need > len(self._a):
+      cap = max(need, 2 * len(self._a))
+      grown = np.zeros((cap,) + self._a.shape[1:], self._a.dtype)
+      grown[:self.n] = self._a[:self.n]
+      self._a = grown
+    self._a[self.n:need] = rows
+    self.n = need
+
+  @property
+  def view(self) -> np.ndarray:
+    return self._a[:self.n]
+
+
+def _resolve_config(config):
+  from lcd_jax.config_utils import apply_overrides
+  from lcd_jax.detector.config import default_config
+  if config is None:
+    return default_config()
+  if isinstance(config, dict):
+    return apply_overrides(default_config(), config)
+  base = default_config()
+  # A config from an older file may lack newer fields: fill them from the defaults.
+  merged = base.to_dict()
+  _deep_update(merged, config.to_dict() if hasattr(config, "to_dict") else dict(config))
+  import ml_collections
+  return ml_collections.ConfigDict(merged)
+
+
+def _deep_update(dst: dict, src: dict) -> None:
+  for k, v in src.items():
+    if isinstance(v, dict) and isinstance(dst.get(k), dict):
+      _deep_update(dst[k], v)
+    else:
+      dst[k] = v
+
+
+def _check_config(c) -> None:
+  require(c.mode in ("two_tier", "single"), f"detector mode {c.mode!r}: use two_tier or single")
+  for name in ("alpha", "beta", "gamma"):
+    v = float(c[name])
+    require(-1.0 <= v <= 1.0, f"detector {name}={v}: similarities are cosines, use a value in [-1, 1]")
+  require(int(c.exclude) >= 1, f"detector exclude={c.exclude}: the exclusion window must be >= 1 frame")
+  require(int(c.top_k) >= 1, f"detector top_k={c.top_k}: fetch at least one key frame")
+  require(int(c.consistency) >= 1, f"detector consistency={c.consistency}: k must be >= 1 (1 = off)")
+  require(c.keyframe_feature in ("low", "high"), f"detector keyframe_feature={c.keyframe_feature!r}: use low or high")
+  require(c.data_h in ("high", "low"), f"detector data_h={c.data_h!r}: use high (seed 001) or low")
+  require(c.center in ("mean", "none"), f"detector center={c.center!r}: use mean or none")
+  require(int(c.center_frames) >= 1, f"detector center_frames={c.center_frames}: use at least 1 frame")
+  require(c.fill in masking.FILLS, f"detector fill={c.fill!r}: use one of {', '.join(masking.FILLS)}")
+
+
+class LoopDetector:
+  """Online loop-closure detector (see the module docstring).
+
+  config: None (defaults of `lcd_jax/detector/config.py` = `configs/detector.py`),
+    a dict of overrides ({"alpha": 0.85}), or a ConfigDict.
+  model: `lcd_jax.api.load(workdir)` (any trained workdir: autoencoder or
+    siamese), or `(module, variables)` / `(module, variables, (H, W))`. Only
+    `module.features` is used (Data(L) = "low", Data(H) = "high"), compared by
+    cosine: a Siamese concat head's learned `compare` is not used.
+  masker: overrides `config.mask` with a masker object (see masking.py).
+  """
+
+  def __init__(self, config, model, *, masker=None):
+    self.config = _resolve_config(config)
+    _check_config(self.config)
+    self.encoder = model if isinstance(model, FeatureEncoder) else FeatureEncoder(model)
+    self.masker = masker if masker is not None else masking.make_masker(
+        self.config.mask, **{k: self.config.motion[k] for k in ("model", "threshold", "scale", "dilate", "min_area")})
+    self.reset()
+
+  # ------------------------------------------------------------------ state
+
+  def reset(self) -> None:
+    """Empties the map (a new run)."""
+    from lcd_jax.index import make_index
+    d_low, d_high = self.encoder.dims
+    self._low = _Buffer(d_low)                       # Data(L): every frame
+    self._t = _Buffer(0, np.int64)                   # frame id of every frame
+    self._kf = _Buffer(0, np.int64)                  # frame index of every key frame
+    d_h = d_low if self.config.data_h == "low" else d_high
+    self._high_index = make_index(self.config.index, d_h)      # Data(H): key frames, id = key-frame number
+    self._low_index = make_index(self.config.index, d_low) if self.config.mode == "single" else None
+    self._images = []                                 # frames kept for geometric verification
+    self._ref = None                                  # descriptor of the reference frame
+    self._ref_pending = False                         # the next frame becomes the reference
+    self._last_query = None                           # (query number, match index) of the last candidate
+    self._streak = 0
+    self._n_queries = 0
+    self._mu = None                                   # (mu_low, mu_high) once known (center = "mean")
+    self._pending = []                                # warm-up frames held until the mean is known
+    self.masker.reset()
+
+  def __len__(self) -> int:
+    return self._low.n + len(self._pending)
+
+  @property
+  def center(self) -> tuple[np.ndarray, np.ndarray] | None:
+    """(mu_low, mu_high) the features are centred on, or None (not known yet / center = none)."""
+    return self._mu
+
+  def calibrate(self, frames) -> None:
+    """Sets the centring mean from frames (masked and encoded like the stream), before the first frame."""
+    require(len(self) == 0, "LoopDetector.calibrate: call it before the first frame (or after reset())")
+    frames = np.asarray(frames)
+    require(frames.ndim == 3 and len(frames) > 0, f"calibrate: expected (N, H, W) frames, got shape {frames.shape}")
+    filled, _ = masking.apply_masking(frames, self.masker, self.config.fill)
+    self.masker.reset()
+    low, high = self.encoder.many(filled)
+    self.set_center(low.mean(0), high.mean(0))
+
+  def set_center(self, mu_low, mu_high) -> None:
+    """Sets the centring mean directly (raw, uncentred feature space)."""
+    d_low, d_high = self.encoder.dims
+    mu_low, mu_high = np.asarray(mu_low, np.float32).reshape(-1), np.asarray(mu_high, np.float32).reshape(-1)
+    require(mu_low.shape == (d_low,) and mu_high.shape == (d_high,),
+            f"set_center: expected means of sizes {d_low} and {d_high}, got {mu_low.shape} and {mu_high.shape}")
+    self._mu = (mu_low, mu_high)
+
+  def _centred(self, low, high):
+    """Raw encoder features -> the stored / compared form (centred and re-normalised when center = mean)."""
+    low = np.asarray(low, np.float32).reshape(-1)
+    high = np.asarray(high, np.float32).reshape(-1)
+    if self.config.center == "mean":
+      mu_low, mu_high = self._mu
+      low, high = low - mu_low, high - mu_high
+      low, high = low / max(float(np.linalg.norm(low)), 1e-8), high / max(float(np.linalg.norm(high)), 1e-8)
+    # data_h = low (an ablation): Data(H) holds the key frames' low-dimensional descriptors.
+    return (low, low) if self.config.data_h == "low" else (low, high)
+
+  def _finish_warmup(self) -> None:
+    """Fixes the mean from the held-back frames and inserts them."""
+    if self._mu is None and self._pending:
+      lows = np.stack([p[0] for p in self._pending])
+      highs = np.stack([p[1] for p in self._pending])
+      self.set_center(lows.mean(0), highs.mean(0))
+    pending, self._pending = self._pending, []
+    for low, high, t, image, keyframe in pending:
+      self._insert(*self._centred(low, high), t, image, keyframe)
+
+  @property
+  def n_keyframes(self) -> int:
+    return self._kf.n
+
+  @property
+  def keyframes(self) -> np.ndarray:
+    """Frame ids of the key frames."""
+    return self._t.view[self._kf.view]
+
+  @property
+  def frame_ids(self) -> np.ndarray:
+    """Frame ids of every frame in the map (warm-up frames included)."""
+    return np.r_[self._t.view, np.array([p[2] for p in self._pending], np.int64)]
+
+  # ------------------------------------------------------------------ public streaming API
+
+  def add(self, image, t: int | None = None) -> Detection | None:
+    """Streams one frame: query the map (frames older than the exclusion window), then insert it."""
+    image = np.asarray(image)
+    require(image.ndim == 2, f"LoopDetector.add: expected one grey (H, W) frame, got shape {image.shape}")
+    image = self._preprocess(image)
+    low, high = self.encoder.one(image)
+    return self.add_features(low, high, t, image=image).detection
+
+  def insert(self, image, t: int | None = None) -> None:
+    """Adds a frame to the map without querying (e.g. the database traversal)."""
+    image = self._preprocess(np.asarray(image))
+    low, high = self.encoder.one(image)
+    self.insert_features(low, high, t, image=image)
+
+  def query(self, image) -> Detection | None:
+    """Looks a frame up in the whole map without adding it (cross-traversal queries)."""
+    image = self._preprocess(np.asarray(image))
+    low, high = self.encoder.one(image)
+    return self.query_features(low, high, image=image).detection
+
+  # ------------------------------------------------------------------ feature-level API (batch helpers, sweeps)
+
+  def add_features(self, low, high, t: int | None = None, image=None) -> Lookup:
+    """`add` for precomputed (already masked) raw encoder features."""
+    n = len(self)
+    t = n if t is None else int(t)
+    res = self._lookup(low, high, max_frame=n - int(self.config.exclude), query_t=t, image=image)
+    self.insert_features(low, high, t, image=image)
+    return res
+
+  def query_features(self, low, high, image=None, query_t: int | None = None) -> Lookup:
+    """`query` for precomputed raw encoder features."""
+    return self._lookup(low, high, max_frame=len(self) - 1,
+                        query_t=self._n_queries if query_t is None else int(query_t), image=image)
+
+  def insert_features(self, low, high, t: int | None = None, image=None, keyframe: bool | None = None) -> None:
+    """Appends a frame (raw encoder features) to Data(L), and to Data(H) when it is a key frame.
+
+    keyframe: None = seed 001's beta rule; True / False force the decision."""
+    low = np.asarray(low, np.float32).reshape(-1)
+    high = np.asarray(high, np.float32).reshape(-1)
+    n = len(self)
+    t = n if t is None else int(t)
+    last = self._pending[-1][2] if self._pending else (int(self._t.view[-1]) if self._low.n else None)
+    require(last is None or t > last, f"LoopDetector: frame id t={t} must increase (last was {last})")
+    require(not self.config.geometric.enabled or image is not None,
+            "LoopDetector: geometric verification needs the frames; pass image=")
+    image = None if not self.config.geometric.enabled else np.asarray(image, np.uint8)
+    if self.config.center == "mean" and self._mu is None:
+      self._pending.append((low, high, t, image, keyframe))
+      if len(self._pending) >= int(self.config.center_frames):
+        self._finish_warmup()
+      return
+    self._insert(*self._centred(low, high), t, image, keyframe)
+
+  def _insert(self, low, high, t: int, image, keyframe: bool | None) -> None:
+    n = self._low.n
+    if keyframe is None:
+      keyframe = self._is_keyframe(low, high)
+    elif keyframe:
+      self._ref_pending = True
+    self._low.append(low)
+    self._t.append(t)
+    if self._low_index is not None:
+      self._low_index.add(low[None])
+    if keyframe:
+      self._kf.append(n)
+      self._high_index.add(high[None])
+    if image is not None:
+      self._images.append(image)
+
+  # ------------------------------------------------------------------ internals
+
+  def _preprocess(self, image_HxW: np.ndarray) -> np.ndarray:
+    require(image_HxW.ndim == 2, f"LoopDetector: expected one grey (H, W) frame, got shape {image_HxW.shape}")
+    if image_HxW.dtype != np.uint8:
+      a = np.asarray(image_HxW, np.float32)
+      image_HxW = np.clip(np.rint(a * 255.0 if a.max() <= 1.0 else a), 0, 255).astype(np.uint8)
+    mask = self.masker(image_HxW)
+    return masking.fill(image_HxW, mask, self.config.fill)
+
+  def _is_keyframe(self, low, high) -> bool:
+    """Seed 001, Fig. 2: first frame = key frame; the frame after a key frame = reference;
+    a frame less similar than beta to the reference = key frame."""
+    desc = low if self.config.keyframe_feature == "low" else high
+    if self._low.n == 0:
+      self._ref_pending = True
+      return True
+    if self._ref_pending:
+      self._ref, self._ref_pending = desc.copy(), False
+      return False
+    if float(desc @ self._ref) < float(self.config.beta):
+      self._ref_pending = True
+      return True
+    return False
+
+  def _ranges(self, high, max_frame: int) -> np.ndarray | None:
+    """Frame indices of the ranges of the key frames with Data(H) similarity >= alpha."""
+    kf = self._kf.view
+    n_ok = int(np.searchsorted(kf, max_frame, side="right"))   # key frames starting by max_frame
+    if n_ok == 0:
+      return None
+    k = min(int(self.config.top_k), n_ok)
+    scores, ids = self._high_index.search(high[None], k, max_id=n_ok - 1)
+    scores, ids = np.asarray(scores)[0], np.asarray(ids)[0]
+    sel = ids[(ids >= 0) & (ids < n_ok) & (scores >= float(self.config.alpha))]
+    if len(sel) == 0:
+      return None
+    m = int(self.config.range_margin)
+    ends = np.r_[kf[1:] - 1, self._low.n - 1]
+    parts = [np.arange(max(0, kf[i] - m), min(max_frame, ends[i] + m) + 1) for i in sel]
+    return np.unique(np.concatenate(parts)), len(sel)
+
+  def _lookup(self, low, high, *, max_frame: int, query_t: int, image) -> Lookup:
+    q = self._n_queries
+    self._n_queries += 1
+    match, score, n_ranges = -1, -np.inf, 0
+    if max_frame >= 0 and len(self):
+      if self._pending:        # a query needs the map: the warm-up ends here
+        self._finish_warmup()
+      low, high = self._centred(low, high)
+      if self.config.mode == "two_tier":
+        found = self._ranges(high, max_frame)
+        if found is not None:
+          idx, n_ranges = found
+          s = self._low.view[idx] @ low
+          b = int(np.argmax(s))
+          match, score = int(idx[b]), float(s[b])
+      else:
+        scores, ids = self._low_index.search(low[None], 1, max_id=max_frame)
+        j, s = int(np.asarray(ids)[0, 0]), float(np.asarray(scores)[0, 0])
+        if 0 <= j <= max_frame:
+          match, score, n_ranges = j, s, 1
+    # Temporal consistency over consecutive queries.
+    candidate = match >= 0 and score >= float(self.config.gamma)
+    if candidate:
+      agree = (self._last_query is not None and self._last_query[0] == q - 1
+               and abs(match - self._last_query[1]) <= int(self.config.consistency_tol))
+      self._streak = self._streak + 1 if agree else 1
+      self._last_query = (q, match)
+    else:
+      self._streak = 0
+    detection = None
+    if candidate and self._streak >= int(self.config.consistency):
+      verified = None
+      if self.config.geometric.enabled:
+        verified = self._verify(image, match)
+      if not (self.config.geometric.required and verified is False):
+        detection = Detection(query=int(query_t), match=int(self._t.view[match]), score=score, verified=verified)
+    return Lookup(match=match, score=score, n_ranges=n_ranges, detection=detection)
+
+  def _verify(self, image, match: int) -> bool:
+    from lcd_jax.detector.verify import verify_pair
+    require(image is not None, "LoopDetector: geometric verification needs the query frame; pass image=")
+    g = self.config.geometric
+    return verify_pair(image, self._images[match], n_features=int(g.n_features), ratio=float(g.ratio),
+                       ransac_threshold=float(g.ransac_threshold), min_inliers=int(g.min_inliers),
+                       min_height=int(g.min_height)).verified
+
+  # ------------------------------------------------------------------ persistence (mapstore.py)
+
+  def save(self, path: str) -> None:
+    """Writes the whole map atomically (a crash keeps the previous file)."""
+    from lcd_jax.detector.mapstore import save_map
+    save_map(self, path)
+
+  @classmethod
+  def load(cls, path: str, model, *, masker=None, config_overrides: dict | None = None) -> "LoopDetector":
+    """A detector that resumes the map saved at `path` (with the model that built it)."""
+    from lcd_jax.detector.mapstore import load_map
+    return load_map(path, model, masker=masker, config_overrides=config_overrides)

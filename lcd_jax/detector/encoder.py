@@ -1,0 +1,76 @@
+"""The detector's view of a model: (low, high) features of grey frames, batch 1 or batched."""
+
+from __future__ import annotations
+
+import hashlib
+
+import jax
+import numpy as np
+
+from lcd_jax import api
+from lcd_jax.data import images as image_io
+from lcd_jax.errors import LcdError, require
+
+
+class FeatureEncoder:
+  """Wraps `lcd_jax.api.Model`, or `(module, variables)` / `(module, variables, input_size)`.
+
+  `low` = the descriptor of Data(L) (`features(...)["low"]`), `high` = the
+  pre-bottleneck maps of Data(H) (`features(...)["high"]`), both L2-normalised.
+  For a bare module the input size comes from the tuple or `module.input_size`.
+  """
+
+  def __init__(self, model, input_size=None):
+    if isinstance(model, api.Model):
+      module, variables, size = model.module, model.variables, model.input_size
+    elif isinstance(model, (tuple, list)) and len(model) in (2, 3):
+      module, variables = model[0], model[1]
+      size = model[2] if len(model) == 3 else (input_size or getattr(module, "input_size", None))
+    else:
+      raise LcdError("LoopDetector model: pass lcd_jax.api.load(WORKDIR) or a (module, variables) pair")
+    require(size is not None, "LoopDetector model: give (module, variables, (H, W)); the module has no input_size")
+    require(hasattr(module, "features"), f"LoopDetector model: {type(module).__name__} has no features() method")
+    self.module, self.variables = module, variables
+    self.input_size = tuple(int(v) for v in size)
+    self._fn = jax.jit(lambda v, x: api.features(module, v, x))
+    self._dims = None
+
+  @property
+  def dims(self) -> tuple[int, int]:
+    """(D_low, D_high)."""
+    if self._dims is None:
+      low, high = self.one(np.zeros(self.input_size, np.uint8))
+      self._dims = (low.shape[0], high.shape[0])
+    return self._dims
+
+  def fingerprint(self) -> str:
+    """A hash of the parameters and input size: a saved map only loads with the model that built it."""
+    h = hashlib.sha1(repr((type(self.module).__name__, self.input_size)).encode())
+    for path, leaf in sorted(jax.tree_util.tree_flatten_with_path(self.variables)[0], key=lambda kv: str(kv[0])):
+      a = np.asarray(leaf)
+      h.update(str(path).encode())
+      h.update(str(a.shape).encode())
+      h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+  def one(self, image_HxW: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(low_D, high_F) of one grey frame (any size: resized to the model's input)."""
+    x = image_io.resize(np.asarray(image_HxW, np.uint8), self.input_size)[None]
+    out = self._fn(self.variables, x)
+    return np.asarray(out["low"][0], np.float32), np.asarray(out["high"][0], np.float32)
+
+  def many(self, images_NxHxW: np.ndarray, batch_size: int = 128) -> tuple[np.ndarray, np.ndarray]:
+    """(low_NxD, high_NxF), in fixed-size batches (the last padded) so it compiles once."""
+    images = image_io.resize(np.asarray(images_NxHxW, np.uint8), self.input_size)
+    n = len(images)
+    require(n > 0, "no frames to encode (empty sequence)")
+    lows, highs = [], []
+    for a in range(0, n, batch_size):
+      chunk = images[a:a + batch_size]
+      pad = batch_size - len(chunk) if n > batch_size else 0
+      if pad:
+        chunk = np.concatenate([chunk, np.zeros((pad,) + chunk.shape[1:], chunk.dtype)])
+      out = jax.device_get(self._fn(self.variables, chunk))
+      lows.append(np.asarray(out["low"][:len(chunk) - pad], np.float32))
+      highs.append(np.asarray(out["high"][:len(chunk) - pad], np.float32))
+    return np.concatenate(lows), np.concatenate(highs)

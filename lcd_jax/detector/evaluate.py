@@ -1,0 +1,222 @@
+"""Running the detector over a whole sequence, and scoring it with PROTOCOL.md's metrics.
+
+`run_sequence(detector, frames)` -> (candidates_N, scores_N), the form of
+`lcd_jax.eval.protocol.evaluate_candidates` (-1 = no loop reported).
+
+Two ways to stream: `online=True` calls `add` / `insert` / `query` frame by
+frame (batch-1 encoding, the robot's view, timed per query); the default
+precomputes the masked frames and their features in batches, then streams the
+features (same decisions, much faster: used by sweeps and tests).
+
+Cross-traversal data (Nordland): the database traversal is inserted into the
+map first, then every query frame is looked up (no exclusion window).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from lcd_jax.detector import masking
+from lcd_jax.errors import require
+
+
+@dataclasses.dataclass
+class SequenceResult:
+  candidates: np.ndarray      # (M,) reported match (frame index) per query, -1 = none
+  scores: np.ndarray          # (M,) its Data(L) score (-inf where none)
+  raw_candidates: np.ndarray  # (M,) best match of the open ranges before gamma / consistency, -1 = no range
+  raw_scores: np.ndarray
+  verified: np.ndarray        # (M,) int8: 1 / 0 geometric verdict, -1 not checked or no loop
+  ms_per_query: float         # median wall time per query (see `online`)
+  n_keyframes: int
+  n_frames: int
+
+
+@dataclasses.dataclass
+class Features:
+  """Masked frames and their features, computed once (e.g. for a sweep)."""
+  images: np.ndarray | None   # (N, H, W) masked frames (kept only for geometric verification)
+  low: np.ndarray
+  high: np.ndarray
+
+
+def calibration_frames(model, spec: str = "train", n: int = 512) -> np.ndarray | None:
+  """Frames for `LoopDetector.calibrate`: "train" = the model's own training data (its config's
+  data and split), "none" = None (the detector then centres on its warm-up frames), else a
+  dataset spec. At most `n` frames, evenly spaced (both traversals for cross-traversal data)."""
+  from lcd_jax.data.specs import load_dataset
+  if spec == "none":
+    return None
+  if spec == "train":
+    ds = load_dataset(model.config.data, split=model.config.split)
+  else:
+    ds = load_dataset(spec)
+  images = ds.all_images()
+  idx = np.unique(np.linspace(0, len(images) - 1, min(n, len(images))).astype(int))
+  return images[idx]
+
+
+def encode_frames(detector, frames: np.ndarray, *, keep_images: bool | None = None,
+                  progress: bool = False) -> Features:
+  """Masks (with the detector's masker, in stream order) and encodes frames in batches."""
+  frames = np.asarray(frames)
+  require(frames.ndim == 3 and len(frames) > 0, f"expected a non-empty (N, H, W) sequence, got shape {frames.shape}")
+  masked, _ = masking.apply_masking(frames, detector.masker, detector.config.fill, progress=progress)
+  low, high = detector.encoder.many(masked)
+  keep = detector.config.geometric.enabled if keep_images is None else keep_images
+  return Features(masked if keep else None, low, high)
+
+
+def process_sequence(detector, frames=None, queries=None, *, features: Features | None = None,
+                     query_features: Features | None = None, online: bool = False,
+                     progress: bool = True) -> SequenceResult:
+  """Streams a sequence (and, for cross-traversal data, then its queries) through `detector`.
+
+  The detector must be empty (a fresh one). In-sequence: every frame is `add`ed
+  (queried, then inserted) with t = its index. Cross-traversal: `frames` are
+  inserted, then each of `queries` is looked up; candidates index `frames`.
+  """
+  from tqdm import tqdm
+  require(len(detector) == 0, "run_sequence needs an empty detector (a fresh LoopDetector or .reset())")
+  cross = queries is not None or query_features is not None
+  if online:
+    require(frames is not None, "online=True streams images: pass frames")
+  elif features is None:
+    features = encode_frames(detector, frames, progress=False)
+  if cross and not online and query_features is None:
+    # Queries are a stream of their own: the motion masker must not carry the last database frame over.
+    detector.masker.reset()
+    query_features = encode_frames(detector, queries)
+  n_db = len(frames) if online else len(features.low)
+  n_q = (len(queries) if online else len(query_features.low)) if cross else n_db
+  cand = np.full(n_q, -1, np.int64)
+  score = np.full(n_q, -np.inf)
+  raw_c = np.full(n_q, -1, np.int64)
+  raw_s = np.full(n_q, -np.inf)
+  verified = np.full(n_q, -1, np.int8)
+  times = []
+
+  def record(i, lk):
+    raw_c[i], raw_s[i] = lk.match, lk.score
+    if lk.detection is not None:
+      cand[i], score[i] = lk.match, lk.detection.score
+      if lk.detection.verified is not None:
+        verified[i] = int(lk.detection.verified)
+
+  def image_of(f, i):
+    return None if f is None or f.images is None else f.images[i]
+
+  bar = tqdm(total=n_db + (n_q if cross else 0), desc="detect", unit="frame", disable=not progress,
+             dynamic_ncols=True)
+  try:
+    for i in range(n_db):
+      if online:
+        t0 = time.perf_counter()
+        if cross:
+          detector.insert(frames[i], t=i)
+        else:
+          lk = _online_add(detector, frames[i], i)
+          times.append(time.perf_counter() - t0)
+          record(i, lk)
+      elif cross:
+        detector.insert_features(features.low[i], features.high[i], t=i, image=image_of(features, i))
+      else:
+        t0 = time.perf_counter()
+        lk = detector.add_features(features.low[i], features.high[i], t=i, image=image_of(features, i))
+        times.append(time.perf_counter() - t0)
+        record(i, lk)
+      bar.update(1)
+    if cross:
+      detector.masker.reset()
+      for i in range(n_q):
+        t0 = time.perf_counter()
+        if online:
+          lk = _online_query(detector, queries[i], i)
+        else:
+          lk = detector.query_features(query_features.low[i], query_features.high[i],
+                                       image=image_of(query_features, i), query_t=i)
+        times.append(time.perf_counter() - t0)
+        record(i, lk)
+        bar.update(1)
+  finally:
+    bar.close()
+  return SequenceResult(cand, score, raw_c, raw_s, verified,
+                        float(np.median(times) * 1e3) if times else float("nan"), detector.n_keyframes, n_db)
+
+
+def _online_add(detector, image, t):
+  image = detector._preprocess(np.asarray(image))
+  low, high = detector.encoder.one(image)
+  return detector.add_features(low, high, t, image=image)
+
+
+def _online_query(detector, image, t):
+  image = detector._preprocess(np.asarray(image))
+  low, high = detector.encoder.one(image)
+  return detector.query_features(low, high, image=image, query_t=t)
+
+
+def run_sequence(detector, frames, queries=None, *, gate: bool = True, **kwargs):
+  """(candidates_M, scores_M) for `evaluate_candidates`.
+
+  gate=True: the reported loops (alpha, gamma, consistency). gate=False: the
+  best Data(L) match of the ranges opened by alpha, before gamma and
+  consistency, so a threshold sweep over its scores plays gamma's role."""
+  r = process_sequence(detector, frames, queries, **kwargs)
+  return (r.candidates, r.scores) if gate else (r.raw_candidates, r.raw_scores)
+
+
+def gated_accuracy(candidates, gt, *, in_sequence: bool, exclude: int, tolerance: int) -> dict:
+  """Seed 001's "loop closure detection accuracy" at the detector's own gates.
+
+  A query (in-sequence: every frame i >= exclude, which has an allowed frame)
+  is correct when it reports a true loop (TP per PROTOCOL.md), or reports
+  nothing and has no loop in its ground-truth row. Also precision / recall of
+  the reported loops (the operating point the thresholds pick).
+  """
+  from lcd_jax.eval.protocol import true_positive_mask
+  gt = np.asarray(gt, bool)
+  if in_sequence:
+    gt = np.tril(gt, -1)
+  m = gt.shape[0]
+  cand = np.asarray(candidates, np.int64)
+  tp = true_positive_mask(cand, gt, tolerance)
+  declared = cand >= 0
+  positive = gt.any(axis=1)
+  rows = np.arange(m) >= (exclude if in_sequence else 0)
+  correct = (declared & tp) | (~declared & ~positive)
+  n_decl, n_tp, n_pos = int(declared.sum()), int(tp.sum()), int(positive.sum())
+  return {"accuracy": float(correct[rows].mean()) if rows.any() else 0.0,
+          "precision": n_tp / n_decl if n_decl else 0.0,
+          "recall": n_tp / n_pos if n_pos else 0.0,
+          "n_declared": n_decl, "n_true_positives": n_tp}
+
+
+def evaluate_result(result: SequenceResult, dataset, *, exclude: int, tolerance: int | None = None) -> dict:
+  """PROTOCOL.md metrics of the reported loops (and of the ungated candidates), plus gated accuracy."""
+  from lcd_jax.data.dataset import IN_SEQUENCE
+  from lcd_jax.eval.protocol import evaluate_candidates
+  require(dataset.gt is not None, f"{dataset.name}: no ground truth, so nothing can be scored")
+  in_seq = dataset.protocol == IN_SEQUENCE
+  tol = (dataset.tolerance if tolerance is None else int(tolerance)) if in_seq else 0
+  gated = evaluate_candidates(result.candidates, result.scores, dataset.gt, in_sequence=in_seq, tolerance=tol)
+  raw = evaluate_candidates(result.raw_candidates, result.raw_scores, dataset.gt, in_sequence=in_seq, tolerance=tol)
+  acc = gated_accuracy(result.candidates, dataset.gt, in_sequence=in_seq, exclude=exclude, tolerance=tol)
+  out = {k: gated[k] for k in ("r_at_1", "r_at_100p", "ap", "n_queries", "n_frames")}
+  out.update(acc)
+  out.update({"ungated_r_at_1": raw["r_at_1"], "ungated_r_at_100p": raw["r_at_100p"], "ungated_ap": raw["ap"],
+              "ms_per_query": result.ms_per_query, "n_keyframes": result.n_keyframes,
+              "exclude": exclude if in_seq else 0, "tolerance": tol})
+  return out
+
+
+def single_stage(low_db: np.ndarray, dataset, *, low_q: np.ndarray | None = None, exclude: int | None = None) -> dict:
+  """The same model without the detector: argmax over the full Data(L) similarity (PROTOCOL.md's `model` row)."""
+  from lcd_jax.eval.protocol import evaluate_similarity
+  q = low_db if low_q is None else low_q
+  S = q @ low_db.T
+  out = evaluate_similarity(S, dataset, exclude=exclude)
+  return {k: out[k] for k in ("r_at_1", "r_at_100p", "ap", "n_queries", "n_frames")}

@@ -1,0 +1,114 @@
+"""`lcd detect` end to end on a tiny world with a tiny trained workdir: CSV, protocol JSON,
+map save / resume, image folders, the alpha x gamma sweep table, one-line errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+
+from lcd_jax.cli import main
+from tests.conftest import tiny_ae_config
+
+WORLD = "synthetic:frames=240,blocks=2,loops=1,speed=0.5,size=32x64,exclude=20"
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+  from lcd_jax.train.loop import train_and_evaluate
+  wd = str(tmp_path_factory.mktemp("det") / "ae")
+  train_and_evaluate(tiny_ae_config(WORLD, num_steps=4), wd, progress=False)
+  return wd
+
+
+def read_csv(path):
+  with open(path) as f:
+    return list(csv.reader(f))
+
+
+def test_detect_writes_csv_json_and_map_then_resumes(workdir, tmp_path, capsys):
+  out, js, mp = str(tmp_path / "loops.csv"), str(tmp_path / "m.json"), str(tmp_path / "map.npz")
+  rc = main(["detect", "--workdir", workdir, "--dataset", WORLD, "--out", out, "--json", js, "--save-map", mp,
+             "--alpha", "-1", "--gamma", "0", "--consistency", "1", "--no-progress"])
+  assert rc == 0
+  rows = read_csv(out)
+  assert rows[0] == ["query", "match", "score", "verified"]
+  body = [(int(q), int(m), float(s), v) for q, m, s, v in rows[1:]]
+  assert len(body) > 50
+  assert all(m <= q - 20 and s >= 0.0 and v == "" for q, m, s, v in body)   # exclusion window, gamma, no geometry
+  metrics = json.load(open(js))
+  assert metrics["dataset"] == WORLD and metrics["protocol"] == "in-sequence" and metrics["n_frames"] == 240
+  row = metrics["rows"][0]
+  assert row["method"] == "detector"
+  for key in ("r_at_1", "r_at_100p", "ap", "accuracy", "precision", "recall"):
+    assert 0.0 <= row[key] <= 1.0
+  assert row["n_queries"] > 0 and row["ms_per_query"] > 0 and row["n_declared"] == len(body)
+  summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+  assert summary["map_frames"] == 240 and summary["loops"] == len(body)
+
+  # Resume: the next frames continue the saved stream (ids from 240 on) and may match the old map.
+  out2 = str(tmp_path / "more.csv")
+  rc = main(["detect", "--workdir", workdir, "--dataset", WORLD + ",limit=30", "--out", out2, "--load-map", mp,
+             "--save-map", mp, "--no-progress"])
+  assert rc == 0
+  more = read_csv(out2)[1:]
+  assert all(240 <= int(q) < 270 and int(m) <= int(q) - 20 for q, m, _, _ in more)
+  from lcd_jax.detector.mapstore import read_header
+  assert read_header(mp)["n_frames"] == 270
+
+
+def test_detect_on_an_image_folder_and_errors(workdir, tmp_path, capsys):
+  from PIL import Image
+  folder = tmp_path / "frames"
+  folder.mkdir()
+  rng = np.random.default_rng(0)
+  base = rng.integers(0, 255, (6, 32, 64), dtype=np.uint8)
+  for i in range(30):                      # a tiny sequence that comes back to its start
+    Image.fromarray(base[i % 6]).save(folder / f"f{i}.png")
+  out = str(tmp_path / "loops.csv")
+  rc = main(["detect", "--workdir", workdir, "--images", str(folder), "--out", out, "--exclude", "6",
+             "--alpha", "0.9", "--gamma", "0.99", "--consistency", "1", "--no-progress"])
+  assert rc == 0
+  body = read_csv(out)[1:]
+  # Only key frames are reachable through Data(H): here every other frame (random images).
+  assert len(body) >= 10 and all((int(q) - int(m)) % 6 == 0 for q, m, _, _ in body)
+  capsys.readouterr()
+  rc = main(["detect", "--workdir", workdir, "--images", str(folder), "--json", str(tmp_path / "x.json"),
+             "--no-progress"])
+  assert rc == 2 and "no ground truth" in capsys.readouterr().err
+  rc = main(["detect", "--workdir", str(tmp_path / "nope"), "--images", str(folder), "--out", out])
+  err = capsys.readouterr().err
+  assert rc == 2 and "config.json" in err and len(err.strip().splitlines()) == 1
+  rc = main(["detect", "--workdir", workdir, "--images", str(folder), "--out", out, "--mask", "wat"])
+  assert rc == 2 and "--mask" in capsys.readouterr().err
+
+
+def test_detect_sweep_prints_table_one(workdir, tmp_path, capsys):
+  sweep = tmp_path / "sweep.py"
+  sweep.write_text("from lcd_jax.detector.config import default_config\n"
+                   "def get_config():\n  return default_config()\n"
+                   "def get_sweep():\n  return [{'alpha': a, 'gamma': g} for a in (0.0, 0.5) for g in (0.2, 0.6)]\n")
+  md = str(tmp_path / "table.md")
+  rc = main(["detect", "--workdir", workdir, "--dataset", WORLD, "--sweep", str(sweep), "--out", md,
+             "--no-progress"])
+  assert rc == 0
+  text = open(md).read()
+  assert "| alpha \\ gamma | 0.2 | 0.6 |" in text and "| 0.5 |" in text
+  assert "raw_low" in text and "centred_high" in text
+  assert text in capsys.readouterr().out
+
+
+def test_detect_masking_ablation_table(workdir, tmp_path, capsys):
+  md, js = str(tmp_path / "ablation.md"), str(tmp_path / "ablation.json")
+  world = WORLD.replace("frames=240", "frames=120") + ",dynamic=200"
+  rc = main(["detect", "--workdir", workdir, "--dataset", world, "--ablate-masks", "none,labels", "--out", md,
+             "--json", js, "--calibrate", "none", "--no-progress"])
+  assert rc == 0
+  text = open(md).read()
+  assert "| none |" in text and "| labels |" in text
+  rows = json.load(open(js))["rows"]
+  assert [r["mask"] for r in rows] == ["none", "labels"]
+  assert rows[0]["single_low"]["n_queries"] == rows[1]["single_low"]["n_queries"] > 0

@@ -1,0 +1,352 @@
+"""The online two-tier detector: key frames, alpha / gamma gates, exclusion window,
+temporal consistency, geometric check, map save / load (atomic), latency helper.
+
+Most tests drive `add_features` / `insert_features` with hand-made descriptors of
+a tiny model's dimensions, so every decision is known in advance."""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from lcd_jax.detector import LoopDetector, load_map
+from lcd_jax.detector.encoder import FeatureEncoder
+from lcd_jax.errors import LcdError
+from lcd_jax.models.deconvnet import DeconvNetAE
+
+SIZE = (16, 32)
+
+
+@pytest.fixture(scope="module")
+def encoder():
+  module = DeconvNetAE(input_size=SIZE, stages=((2,), (3,)), lca_dim=4)
+  variables = jax.jit(module.init)(jax.random.key(0), np.zeros((1,) + SIZE + (1,), np.float32))  # one compile
+  return FeatureEncoder((module, variables))
+
+
+def unit(v):
+  v = np.asarray(v, np.float32)
+  return v / np.linalg.norm(v)
+
+
+def basis(dim, i, mix=None, w=0.0):
+  """Unit vector e_i, optionally tilted towards e_mix by weight w."""
+  v = np.zeros(dim, np.float32)
+  v[i] = 1.0
+  if mix is not None:
+    v[mix] = w
+  return unit(v)
+
+
+def make(encoder, **overrides):
+  cfg = {"exclude": 3, "alpha": 0.8, "beta": 0.5, "gamma": 0.9, "consistency": 1, "top_k": 4,
+         "range_margin": 0, "center": "none"}
+  cfg.update(overrides)
+  return LoopDetector(cfg, encoder)
+
+
+def test_encoder_dims_and_features(encoder):
+  d_low, d_high = encoder.dims
+  assert (d_low, d_high) == (3 * 4, 4 * 8 * 3)
+  low, high = encoder.one(np.random.default_rng(0).integers(0, 255, (40, 70), dtype=np.uint8))
+  assert low.shape == (d_low,) and high.shape == (d_high,)
+  np.testing.assert_allclose(np.linalg.norm(low), 1.0, rtol=1e-4)
+
+
+def test_keyframe_rule_follows_seed_001(encoder):
+  """First frame = key frame, the next = reference; a frame below beta vs the reference = key frame."""
+  d_low, d_high = encoder.dims
+  det = make(encoder, beta=0.5)
+  h = basis(d_high, 0)
+  a, b = basis(d_low, 0), basis(d_low, 1)
+  lows = [a,   # 0: first frame -> key frame
+          a,   # 1: reference (a)
+          a,   # 2: sim 1 to ref -> no
+          b,   # 3: sim 0 < beta -> key frame
+          b,   # 4: new reference (b)
+          basis(d_low, 1, 0, 0.5),   # 5: sim 0.89 -> no
+          a,   # 6: sim 0 -> key frame
+          a]   # 7: reference
+  for lo in lows:
+    det.insert_features(lo, h)
+  np.testing.assert_array_equal(det.keyframes, [0, 3, 6])
+  assert len(det) == 8
+
+
+def test_centring_warmup_holds_frames_until_the_mean_is_known(encoder):
+  d_low, d_high = encoder.dims
+  rng = np.random.default_rng(5)
+  lows = np.stack([unit(v) for v in rng.standard_normal((8, d_low)) + 3.0])    # a shared offset
+  highs = np.stack([unit(v) for v in rng.standard_normal((8, d_high)) + 3.0])
+  det = make(encoder, center="mean", center_frames=4, exclude=6)
+  for i in range(3):
+    det.add_features(lows[i], highs[i])
+  assert len(det) == 3 and det.center is None and det.n_keyframes == 0
+  det.add_features(lows[3], highs[3])            # 4th frame: the mean is fixed, the 4 frames go in
+  mu_low, mu_high = det.center
+  np.testing.assert_allclose(mu_low, lows[:4].mean(0), rtol=1e-6)
+  stored = det._low.view
+  expect = (lows[:4] - mu_low) / np.linalg.norm(lows[:4] - mu_low, axis=1, keepdims=True)
+  np.testing.assert_allclose(stored, expect, rtol=1e-5, atol=1e-6)
+  assert abs(float(stored[0] @ stored[1])) < 0.9    # the shared offset is gone
+  # The warm-up ends early when a query needs the map (exclude < center_frames).
+  det = make(encoder, center="mean", center_frames=50, exclude=2)
+  for i in range(3):
+    det.add_features(lows[i], highs[i])
+  np.testing.assert_allclose(det.center[0], lows[:2].mean(0), rtol=1e-6)
+  assert det._low.n == 3
+  # calibrate() sets the mean from frames up front, and only before the first frame.
+  det = make(encoder, center="mean")
+  frames = rng.integers(0, 255, (6, 16, 32), dtype=np.uint8)
+  det.calibrate(frames)
+  np.testing.assert_allclose(det.center[0], encoder.many(frames)[0].mean(0), rtol=1e-5)
+  det.add_features(lows[0], highs[0])
+  assert det._low.n == 1
+  with pytest.raises(LcdError, match="before the first frame"):
+    det.calibrate(frames)
+
+
+def _scene(encoder, det, n=10):
+  """Frames 0..n-1 with low e_(i % D) and high = e_0 for frames 0-4, e_1 for frames 5-9;
+  key frames forced at 0 and 5 (so key frame 0 covers frames 0-4, key frame 1 frames 5-9)."""
+  d_low, d_high = encoder.dims
+  for i in range(n):
+    det.insert_features(basis(d_low, i), basis(d_high, 0 if i < 5 else 1), keyframe=i in (0, 5))
+
+
+def test_alpha_opens_only_similar_keyframe_ranges(encoder):
+  d_low, d_high = encoder.dims
+  det = make(encoder, alpha=0.8, gamma=0.5)
+  _scene(encoder, det)
+  # high close to key frame 1 (cos 0.89 >= alpha), low equal to frame 2 (in key frame 0's range).
+  lk = det.query_features(basis(d_low, 2), basis(d_high, 1, 2, 0.5))
+  assert lk.n_ranges == 1 and lk.detection is None       # frame 2 is not in the open range 5-9
+  assert 5 <= lk.match <= 9
+  # Now the high feature points at key frame 0: its range holds frame 2.
+  lk = det.query_features(basis(d_low, 2), basis(d_high, 0))
+  assert lk.detection is not None and lk.detection.match == 2 and lk.detection.score == pytest.approx(1.0)
+  # Below alpha for both key frames: no range, no candidate at all.
+  lk = det.query_features(basis(d_low, 2), basis(d_high, 2))
+  assert lk.n_ranges == 0 and lk.match == -1 and lk.detection is None
+
+
+def test_gamma_gates_the_range_match(encoder):
+  d_low, d_high = encoder.dims
+  det = make(encoder, alpha=0.8, gamma=0.9)
+  _scene(encoder, det)
+  h0 = basis(d_high, 0)
+  weak = basis(d_low, 2, 11, 0.75)       # cos 0.8 with frame 2: below gamma
+  strong = basis(d_low, 2, 11, 0.3)      # cos 0.96: above gamma
+  lk = det.query_features(weak, h0)
+  assert lk.match == 2 and lk.score == pytest.approx(0.8, abs=1e-5) and lk.detection is None
+  lk = det.query_features(strong, h0)
+  assert lk.detection is not None and lk.detection.match == 2
+  assert lk.detection.score == pytest.approx(1 / np.sqrt(1 + 0.09), abs=1e-5)
+  assert lk.detection.verified is None
+
+
+def test_exclusion_window_and_frame_ids(encoder):
+  d_low, d_high = encoder.dims
+  det = make(encoder, exclude=3, alpha=0.5, gamma=0.5, beta=-1.0)
+  h = basis(d_high, 0)
+  found = []
+  for i in range(6):                   # all identical frames: every allowed frame matches
+    lk = det.add_features(basis(d_low, 0), h, t=100 + 10 * i)
+    found.append(lk.detection)
+  assert found[:3] == [None, None, None]     # frames 0-2 have no frame j <= i - 3
+  assert [d.query for d in found[3:]] == [130, 140, 150]
+  for i, d in zip(range(3, 6), found[3:]):
+    assert d.match <= 100 + 10 * (i - 3)     # frame ids of frames older than the window
+  with pytest.raises(LcdError, match="must increase"):
+    det.add_features(basis(d_low, 0), h, t=150)
+
+
+def test_temporal_consistency_needs_k_agreeing_queries(encoder):
+  d_low, d_high = encoder.dims
+  det = make(encoder, consistency=3, consistency_tol=1, alpha=0.8, gamma=0.9)
+  _scene(encoder, det)
+  h = lambda j: basis(d_high, 0 if j < 5 else 1)
+  q = lambda j: det.query_features(basis(d_low, j), h(j)).detection
+  assert q(1) is None and q(2) is None          # streak 1, 2
+  assert q(3) is not None                       # third agreeing query (|3 - 2| <= 1)
+  assert q(4) is not None                       # keeps going
+  assert q(8) is None                           # jump of 4 frames: streak restarts
+  assert q(9) is None
+  assert q(9) is not None                       # |9 - 9| <= 1: third in a row
+  det.query_features(basis(d_low, 0), basis(d_high, 5))   # no candidate: streak broken
+  assert q(9) is None
+
+
+def test_single_stage_mode_searches_every_frame(encoder):
+  d_low, d_high = encoder.dims
+  det = make(encoder, mode="single", gamma=0.9)
+  _scene(encoder, det)
+  lk = det.query_features(basis(d_low, 7), basis(d_high, 3))   # high matches no key frame
+  assert lk.detection is not None and lk.detection.match == 7
+
+
+def test_add_streams_images_end_to_end(encoder):
+  rng = np.random.default_rng(0)
+  frames = rng.integers(0, 255, (12, 20, 40), dtype=np.uint8)
+  det = make(encoder, exclude=5, alpha=-1.0, gamma=-1.0)
+  out = [det.add(f) for f in frames]
+  assert out[:5] == [None] * 5
+  assert all(d is not None and 0 <= d.match <= d.query - 5 for d in out[5:])
+  assert len(det) == 12 and det.n_keyframes >= 1
+  with pytest.raises(LcdError, match="grey"):
+    det.add(np.zeros((2, 20, 40), np.uint8))
+
+
+def test_cross_traversal_insert_then_query(encoder):
+  from lcd_jax.detector import run_sequence
+  rng = np.random.default_rng(1)
+  db = rng.integers(0, 255, (8, 16, 32), dtype=np.uint8)
+  det = make(encoder, alpha=-1.0, gamma=0.99, beta=1.0)   # every other frame a key frame
+  cand, score = run_sequence(det, db, db[::-1].copy(), progress=False)
+  np.testing.assert_array_equal(cand, np.arange(8)[::-1])      # each query finds its own frame
+  assert np.all(score > 0.99)
+
+
+def test_geometric_verification_accepts_same_scene_rejects_other():
+  from lcd_jax.detector.verify import verify_pair
+  rng = np.random.default_rng(0)
+  import cv2
+  scene = (np.clip(cv2.resize(rng.random((24, 48)).astype(np.float32), (192, 96)), 0, 1) * 255).astype(np.uint8)
+  scene = cv2.GaussianBlur(scene, (3, 3), 0)
+  shifted = np.roll(scene, 6, axis=1)
+  other = (np.clip(cv2.resize(rng.random((24, 48)).astype(np.float32), (192, 96)), 0, 1) * 255).astype(np.uint8)
+  same = verify_pair(scene, shifted, min_inliers=12)
+  diff = verify_pair(scene, other, min_inliers=12)
+  assert same.verified and same.inliers >= 12
+  assert not diff.verified and diff.inliers < same.inliers
+
+
+def test_geometric_flag_and_required(encoder):
+  rng = np.random.default_rng(2)
+  frames = rng.integers(0, 255, (6, 16, 32), dtype=np.uint8)
+  det = make(encoder, exclude=1, alpha=-1.0, gamma=-1.0, beta=-1.0,
+             **{"geometric.enabled": True, "geometric.min_inliers": 10_000})
+  out = [det.add(f) for f in frames]
+  assert all(d.verified is False for d in out[1:])
+  det = make(encoder, exclude=1, alpha=-1.0, gamma=-1.0, beta=-1.0,
+             **{"geometric.enabled": True, "geometric.required": True, "geometric.min_inliers": 10_000})
+  assert all(det.add(f) is None for f in frames)
+
+
+def _stream(det, lows, highs, start, stop):
+  return [det.add_features(lows[i], highs[i], t=i).detection for i in range(start, stop)]
+
+
+def _smooth_walk(rng, n, dim, k=6):
+  """n unit vectors along a smooth random curve (consecutive frames similar)."""
+  A = rng.standard_normal((dim, 2 * k))
+  w = rng.uniform(0.05, 0.3, k)
+  i = np.arange(n)[:, None]
+  basis_NxK = np.concatenate([np.cos(w * i), np.sin(w * i)], axis=1)
+  z = basis_NxK @ A.T
+  return z / np.linalg.norm(z, axis=1, keepdims=True)
+
+
+def test_save_load_round_trip_resumes_identically(encoder, tmp_path):
+  rng = np.random.default_rng(3)
+  d_low, d_high = encoder.dims
+  # A smooth route; frames 30.. drive frames 0.. again with a little noise.
+  lows, highs = _smooth_walk(rng, 30, d_low), _smooth_walk(rng, 30, d_high)
+  noisy = lambda z: np.stack([unit(v) for v in z + 0.02 * rng.standard_normal(z.shape)])
+  lows, highs = np.concatenate([lows, noisy(lows)]), np.concatenate([highs, noisy(highs)])
+  cfg = dict(exclude=5, alpha=0.9, beta=0.9, gamma=0.95, consistency=2)
+  ref = make(encoder, **cfg)
+  expected = _stream(ref, lows, highs, 0, 60)
+  assert 10 < sum(d is not None for d in expected[30:]) and 5 < ref.n_keyframes < 30
+  assert all(abs(d.match - (d.query - 30)) <= 2 for d in expected[30:] if d is not None)
+
+  det = make(encoder, **cfg)
+  first = _stream(det, lows, highs, 0, 40)
+  path = str(tmp_path / "map.npz")
+  det.save(path)
+  resumed = load_map(path, encoder)
+  assert len(resumed) == 40 and resumed.n_keyframes == det.n_keyframes
+  np.testing.assert_array_equal(resumed.keyframes, det.keyframes)
+  assert float(resumed.config.gamma) == 0.95
+  rest = _stream(resumed, lows, highs, 40, 60)
+  assert first + rest == expected                  # same detections as the uninterrupted run
+  again = LoopDetector.load(path, encoder, config_overrides={"gamma": 0.97})
+  assert float(again.config.gamma) == 0.97
+
+
+def test_save_during_warmup_keeps_the_held_back_frames(encoder, tmp_path):
+  rng = np.random.default_rng(4)
+  d_low, d_high = encoder.dims
+  lows, highs = _smooth_walk(rng, 40, d_low), _smooth_walk(rng, 40, d_high)
+  cfg = dict(exclude=12, alpha=-1.0, beta=0.9, gamma=-1.0, center="mean", center_frames=10)
+  ref = make(encoder, **cfg)
+  expected = _stream(ref, lows, highs, 0, 40)
+  assert sum(d is not None for d in expected) >= 5
+  det = make(encoder, **cfg)
+  _stream(det, lows, highs, 0, 6)
+  det.save(str(tmp_path / "warm.npz"))
+  resumed = load_map(str(tmp_path / "warm.npz"), encoder)
+  assert len(resumed) == 6 and resumed.center is None
+  assert _stream(resumed, lows, highs, 6, 40) == expected[6:]
+  np.testing.assert_allclose(resumed.center[0], ref.center[0])
+
+
+def test_crash_during_save_keeps_previous_map(encoder, tmp_path, monkeypatch):
+  d_low, d_high = encoder.dims
+  det = make(encoder)
+  _scene(encoder, det)
+  path = str(tmp_path / "map.npz")
+  det.save(path)
+  before = open(path, "rb").read()
+  for i in range(10, 20):
+    det.insert_features(basis(d_low, i % d_low), basis(d_high, i))
+
+  def crash(*a, **k):
+    raise OSError("disk full (simulated)")
+  for target in ("fsync", "replace"):   # mid-write (temp file written, not flushed) and at the rename
+    with monkeypatch.context() as m:
+      m.setattr(os, target, crash)
+      with pytest.raises(OSError, match="simulated"):
+        det.save(path)
+    assert open(path, "rb").read() == before
+    assert sorted(os.listdir(tmp_path)) == ["map.npz"]     # no temp file left behind
+    assert len(load_map(path, encoder)) == 10
+  det.save(path)
+  assert len(load_map(path, encoder)) == 20
+
+
+def test_map_from_another_model_or_garbage_is_refused(encoder, tmp_path):
+  det = make(encoder)
+  _scene(encoder, det)
+  path = str(tmp_path / "map.npz")
+  det.save(path)
+  module = encoder.module
+  other = jax.jit(module.init)(jax.random.key(1), np.zeros((1,) + SIZE + (1,), np.float32))
+  with pytest.raises(LcdError, match="different model"):
+    load_map(path, (module, other))
+  bad = tmp_path / "bad.npz"
+  bad.write_bytes(b"not a zip")
+  with pytest.raises(LcdError, match="not a readable map"):
+    load_map(str(bad), encoder)
+  with pytest.raises(LcdError, match="no such map"):
+    load_map(str(tmp_path / "missing.npz"), encoder)
+
+
+def test_bad_config_is_one_line_error(encoder):
+  with pytest.raises(LcdError, match="alpha"):
+    make(encoder, alpha=1.5)
+  with pytest.raises(LcdError, match="exclusion"):
+    make(encoder, exclude=0)
+  with pytest.raises(LcdError, match="mask"):
+    make(encoder, mask="bogus")
+
+
+def test_measure_latency_reports_percentiles(encoder):
+  from lcd_jax.detector import measure_latency
+  det = make(encoder)
+  out = measure_latency(det, n_map=300, n_queries=20, warmup=3)
+  assert 0 < out["p50_ms"] <= out["p95_ms"]
+  assert out["n_map"] == 300 and out["n_keyframes"] >= 60
