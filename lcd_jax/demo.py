@@ -38,20 +38,28 @@ def run_demo(workdir: str = "runs/demo", *, steps: int = 800, train_spec: str = 
   print(f"demo: 3/3 evaluating on the unseen world {eval_spec}")
   dataset = load_dataset(eval_spec)
   methods = {"model": runner.model_method(model)}
-  if detector:
-    methods.update(_detector_methods(model, dataset))
   methods.update({b: runner.baseline_method(b) for b in baselines})
   report = runner.evaluate(dataset, methods)
+  if detector:
+    report.summary["rows"].insert(1, detector_row(model, dataset))
   written = runner.write_outputs(report, dataset, os.path.join(workdir, "eval.json"))
   print(runner.format_table(report.summary))
   print("demo: wrote " + ", ".join(written + [os.path.join(workdir, n) for n in ("world_frames.png", "world_gt.png")]))
   return report.summary
 
 
-def _detector_methods(model, dataset) -> dict:
-  """The online two-tier detector's row, when the detector package is present."""
-  try:
-    from lcd_jax.detector import evaluation
-  except ImportError:
-    return {}
-  return {"detector": evaluation.detector_method(model)}
+def detector_row(model, dataset) -> dict:
+  """The online two-tier detector (default thresholds) streamed over `dataset`, as a PROTOCOL.md row."""
+  from lcd_jax.detector.config import default_config
+  from lcd_jax.detector.detector import LoopDetector
+  from lcd_jax.detector.evaluate import calibration_frames, evaluate_result, process_sequence
+  config = default_config()
+  config.exclude = int(dataset.exclude) if dataset.exclude > 0 else int(config.exclude)
+  det = LoopDetector(config, model)
+  frames = calibration_frames(model, "train")
+  if frames is not None:
+    det.calibrate(frames)
+  result = process_sequence(det, dataset.frames, dataset.queries, online=True)
+  m = evaluate_result(result, dataset, exclude=int(det.config.exclude))
+  return {"method": "detector", **{k: round(float(m[k]), 6) for k in ("r_at_1", "r_at_100p", "ap")},
+          "n_queries": int(m["n_queries"]), "ms_per_query": round(float(m["ms_per_query"]), 4)}
