@@ -51,8 +51,14 @@ class Relation:
   anchors: np.ndarray         # items with at least one positive
 
 
-def build_relation(dataset: Dataset, neg_gap: int, images: np.ndarray | None = None) -> Relation:
-  """The pool of `dataset` (images optionally already resized) and its relation."""
+def build_relation(dataset: Dataset, neg_gap: int, images: np.ndarray | None = None,
+                   positive_radius: int = -1) -> Relation:
+  """The pool of `dataset` (images optionally already resized) and its relation.
+
+  positive_radius >= 0 (cross-traversal only): train only on the true entries
+  with |t - i| <= positive_radius (e.g. 0: Nordland's exact same frame, not its
+  neighbours 10 s down the line); the others become "unknown", never negatives.
+  """
   require(dataset.gt is not None, f"{dataset.name}: Siamese training needs ground truth; pass gt=FILE in the spec")
   require(neg_gap >= 1, f"neg_gap={neg_gap}: must be at least 1 frame")
   gt = np.asarray(dataset.gt, bool)
@@ -70,7 +76,8 @@ def build_relation(dataset: Dataset, neg_gap: int, images: np.ndarray | None = N
     m, n = gt.shape
     t, i = np.arange(m)[:, None], np.arange(n)[None, :]
     cross_neg = far_from_true(gt, neg_gap) & (np.abs(t - i) >= neg_gap)
-    cross = np.where(gt, POSITIVE, np.where(cross_neg, NEGATIVE, UNKNOWN)).astype(np.int8)  # (M, N)
+    pos = gt & (np.abs(t - i) <= positive_radius) if positive_radius >= 0 else gt
+    cross = np.where(pos, POSITIVE, np.where(cross_neg, NEGATIVE, UNKNOWN)).astype(np.int8)  # (M, N)
     def same(k):
       a = np.arange(k)
       return np.where(np.abs(a[:, None] - a[None, :]) >= neg_gap, NEGATIVE, UNKNOWN).astype(np.int8)
@@ -141,20 +148,58 @@ def sample_triplets(relation: Relation, batch_size: int, seed: int, step: int) -
   return {"a": pos[:, 0].astype(np.int64), "p": pos[:, 1].astype(np.int64), "n": neg.astype(np.int64)}
 
 
-def sample_pk(relation: Relation, groups: int, per_group: int, seed: int, step: int) -> dict:
+def confusable_neighbours(relation: Relation, k: int, size: tuple[int, int] = (8, 16)) -> np.ndarray:
+  """(U, k) for every item the k known negatives that look most like it in a
+  cheap descriptor (area-downsampled, standardised pixels; cosine): places a
+  random batch rarely puts side by side, so that in-batch mining finds hard negatives."""
+  from lcd_jax.data import images as image_io
+  x = image_io.resize(relation.images, size).reshape(len(relation.images), -1).astype(np.float32)
+  x -= x.mean(1, keepdims=True)
+  x /= np.linalg.norm(x, axis=1, keepdims=True) + 1e-6
+  out = np.empty((len(x), k), np.int64)
+  for lo in range(0, len(x), 512):
+    S = x[lo:lo + 512] @ x.T
+    S[relation.rel[lo:lo + 512] != NEGATIVE] = -np.inf
+    out[lo:lo + 512] = np.argsort(-S, axis=1, kind="stable")[:, :k]
+  return out
+
+
+def sample_pk(relation: Relation, groups: int, per_group: int, seed: int, step: int,
+              neighbours: np.ndarray | None = None, hard_fraction: float = 0.0) -> dict:
   """A P x K batch for triplet mining: P anchors that are known negatives of
   one another, each with K - 1 of its positives (repeats when it has fewer,
   which are positives of one another as two augmentations of one image).
+  With `neighbours` (from `confusable_neighbours`), about `hard_fraction` of
+  the anchors are look-alikes of anchors already drawn.
   Returns {"items": (P*K,) ids, "pos", "neg": (P*K, P*K) bool masks}."""
   require(per_group >= 2, f"pairs.per_group={per_group}: a P x K batch needs K >= 2 images per place")
   rng = _rng(seed, step, _SALT_PK)
   chosen: list[int] = []
   order = rng.permutation(relation.anchors)
-  for u in order:  # greedy: keep an anchor only if it is a known negative of every kept one
-    if not chosen or np.all(relation.rel[u, chosen] == NEGATIVE):
+  n_hard = int(round(groups * hard_fraction)) if neighbours is not None else 0
+  has_pos = np.zeros(len(relation.rel), bool)
+  has_pos[relation.anchors] = True
+
+  def fits(u) -> bool:  # an anchor must be a known negative of every kept one
+    return has_pos[u] and u not in chosen and (not chosen or bool(np.all(relation.rel[u, chosen] == NEGATIVE)))
+
+  for u in order:
+    if len(chosen) >= groups - n_hard:
+      break
+    if fits(u):
       chosen.append(int(u))
-      if len(chosen) == groups:
-        break
+      # a look-alike of this anchor joins the batch as another anchor, while hard slots remain
+      if n_hard and len(chosen) < groups:
+        for v in rng.permutation(neighbours[u]):
+          if fits(v):
+            chosen.append(int(v))
+            n_hard -= 1
+            break
+  for u in order:  # fill what the look-alikes did not
+    if len(chosen) >= groups:
+      break
+    if fits(u):
+      chosen.append(int(u))
   while len(chosen) < groups:  # tiny datasets: allow anchors of unknown relation (masks drop those pairs)
     chosen.append(int(order[rng.integers(len(order))]))
   items = []

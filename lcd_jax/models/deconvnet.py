@@ -11,17 +11,28 @@ pool); the decoder mirrors it exactly (unpool, then transposed convs back to
 each conv's input width). LCA = a fully connected map per channel from its
 h x w plane to `lca_dim` values (and back in the decoder).
 Arrays are NHWC; the table's C x H x W is (H, W, C) here.
+
+`impl` picks how the 3x3 convs and the switch pooling run: "plain" (`nn.Conv`,
+`nn.ConvTranspose`, `switch_pool`), "fast" (`fast_conv`: channel-major,
+batch-minor shifted-slice convs in batch tiles, ~10x faster on CPU for these
+widths) or "auto" (fast while every conv is narrow, see
+`fast_conv.fast_is_better`). Both create the same parameter tree and compute the
+same function up to float summation order (tests/test_fast_encoder.py).
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from lcd_jax.models import fast_conv
 from lcd_jax.models.switch_pool import max_pool_with_switches, unpool
+
+IMPLS = ("auto", "fast", "plain")
 
 
 ACTIVATIONS = {"elu": nn.elu, "relu": nn.relu, "leaky_relu": lambda x: nn.leaky_relu(x, 0.1)}
@@ -31,6 +42,26 @@ def activation_fn(name: str):
   if name not in ACTIVATIONS:
     raise ValueError(f"activation {name!r}: use one of {', '.join(ACTIVATIONS)}")
   return ACTIVATIONS[name]
+
+
+def use_fast(impl: str, stages) -> bool:
+  if impl not in IMPLS:
+    raise ValueError(f"impl {impl!r}: use one of {', '.join(IMPLS)}")
+  return impl == "fast" or (impl == "auto" and fast_conv.fast_is_better(stages))
+
+
+class ConvParams(nn.Module):
+  """The parameters of `nn.Conv(features, (3, 3))` / `nn.ConvTranspose` (same names, shapes,
+  initialisers and RNG use), for the fast path, which applies them itself."""
+  features: int
+  in_features: int
+
+  @nn.compact
+  def __call__(self):
+    kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, self.in_features, self.features),
+                        jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+    return kernel, bias
 
 
 def l2_normalize(x: jax.Array, axis: int = -1, eps: float = 1e-8) -> jax.Array:
@@ -55,22 +86,35 @@ class Encoder(nn.Module):
   stages: Sequence[Sequence[int]] = ((2, 3), (5, 8), (5,))
   lca_dim: int = 40
   activation: str = "elu"
+  impl: str = "auto"   # auto | fast | plain (see the module docstring)
+  tile: int = 16       # fast path: images per batch tile
 
   @nn.compact
   def __call__(self, x_BxHxWx1: jax.Array):
     act = activation_fn(self.activation)
-    inter = {}
-    switches = []
-    x = x_BxHxWx1
-    n = 0
-    for s, widths in enumerate(self.stages):
-      for width in widths:
-        n += 1
-        x = act(nn.Conv(width, (3, 3), padding=1, name=f"conv{n}")(x))
-        inter[f"conv{n}"] = x
-      x, sw = max_pool_with_switches(x)
-      switches.append(sw)
-      inter[f"pool{s + 1}"] = x
+    if use_fast(self.impl, self.stages):
+      convs = [ConvParams(co, ci, name=f"conv{n + 1}")()
+               for n, (ci, co) in enumerate(fast_conv.conv_widths(self.stages, x_BxHxWx1.shape[-1]))]
+      inter, tiles = fast_conv.tiled(
+          lambda x_b, _: fast_conv.encoder_tile(convs, self.stages, self.activation, x_b), self.tile, x_BxHxWx1)
+      switches = list(inter.pop("switches"))
+      # The same switches, still in the fast path's per-tile layout: the fast decoder takes these
+      # directly (transposing int8 switches to NHWC and back cost ~15% of a train step).
+      inter["switch_tiles"] = tiles["switches"]
+      x = inter[f"pool{len(self.stages)}"]
+    else:
+      inter = {}
+      switches = []
+      x = x_BxHxWx1
+      n = 0
+      for s, widths in enumerate(self.stages):
+        for width in widths:
+          n += 1
+          x = act(nn.Conv(width, (3, 3), padding=1, name=f"conv{n}")(x))
+          inter[f"conv{n}"] = x
+        x, sw = max_pool_with_switches(x)
+        switches.append(sw)
+        inter[f"pool{s + 1}"] = x
     inter["pre_lca"] = x  # the high-dimensional feature of the two-tier database
     b, h, w, c = x.shape
     code = ChannelwiseDense(self.lca_dim, name="lca_enc")(x.reshape(b, h * w, c))
@@ -80,11 +124,15 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-  """LCA decoder, then unpool + transposed convs mirroring the encoder."""
+  """LCA decoder, then unpool + transposed convs mirroring the encoder.
+
+  switches: the encoder's NHWC "switches", or (fast path, same tile) its "switch_tiles"."""
   stages: Sequence[Sequence[int]] = ((2, 3), (5, 8), (5,))
   plane_hw: tuple[int, int] = (12, 42)
   out_channels: int = 1
   activation: str = "elu"
+  impl: str = "auto"
+  tile: int = 16
 
   @nn.compact
   def __call__(self, code_BxCxK: jax.Array, switches: Sequence[jax.Array]):
@@ -98,6 +146,18 @@ class Decoder(nn.Module):
     in_widths = [self.out_channels] + [wd for stage in self.stages for wd in stage][:-1]
     # in_widths[k] is the input width of encoder conv k (0-based): the target of its mirror.
     conv_index = sum(len(s) for s in self.stages)
+    if use_fast(self.impl, self.stages):
+      deconvs, cur = [], c
+      for k in reversed(range(conv_index)):
+        deconvs.append(ConvParams(in_widths[k], cur, name=f"deconv{len(deconvs) + 1}")())
+        cur = in_widths[k]
+      fn = functools.partial(fast_conv.decoder_tile, deconvs, self.stages, self.activation)
+      if switches[0].ndim == 5:   # the encoder's "switch_tiles" (n_tiles, C, h, w, tile)
+        maps, _ = fast_conv.tiled(lambda x_b, t: fn((x_b, None), t), self.tile, x, {"switches": tuple(switches)})
+      else:                       # NHWC switches, as the plain encoder returns them
+        maps, _ = fast_conv.tiled(lambda a_b, _: fn(a_b, {}), self.tile, (x, tuple(switches)))
+      inter.update(maps)
+      return maps[f"deconv{conv_index}"], inter
     n_deconv = 0
     for s in reversed(range(len(self.stages))):
       x = unpool(x, switches[s])
@@ -118,18 +178,20 @@ class DeconvNetAE(nn.Module):
   stages: Sequence[Sequence[int]] = ((2, 3), (5, 8), (5,))
   lca_dim: int = 40
   activation: str = "elu"  # the seed names none; ReLU units die in these 2-5 channel layers (measured)
+  impl: str = "auto"       # auto | fast | plain: how the convs run (same parameters, same function)
+  tile: int = 16           # fast path: images per batch tile
 
   def setup(self):
     factor = 2 ** len(self.stages)
     h, w = self.input_size
     if h % factor or w % factor:
       raise ValueError(f"input size {h}x{w} must be divisible by {factor} ({len(self.stages)} pooling layers)")
-    self.encoder = Encoder(self.stages, self.lca_dim, self.activation)
-    self.decoder = Decoder(self.stages, (h // factor, w // factor), 1, self.activation)
+    self.encoder = Encoder(self.stages, self.lca_dim, self.activation, self.impl, self.tile)
+    self.decoder = Decoder(self.stages, (h // factor, w // factor), 1, self.activation, self.impl, self.tile)
 
   def __call__(self, x_BxHxWx1: jax.Array):
     code, enc = self.encoder(x_BxHxWx1)
-    logits, dec = self.decoder(code, enc["switches"])
+    logits, dec = self.decoder(code, enc.get("switch_tiles", enc["switches"]))
     return nn.sigmoid(logits), {**enc, **dec, "reconstruction": nn.sigmoid(logits)}
 
   def features(self, x_BxHxWx1: jax.Array) -> dict:

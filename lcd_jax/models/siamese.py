@@ -1,7 +1,9 @@
 """Seed 000's Siamese network: twin branches with shared weights (the DeconvNet
 autoencoder's `Encoder`, so that its trained weights can initialise them), and one of two heads.
 
-Branch feature f = L2-normalised flattened LCA code of the encoder (C * K values).
+Branch feature f = L2-normalised flattened LCA code of the encoder (C * K values;
+`branch_feature="high"`: the pre-LCA maps instead). `input_norm="standardize"`
+first gives each image zero mean and unit spread (kept around 0.5).
 Heads (`model.head`):
 - "concat" (seed 000): [f_a, f_b] -> 3 hidden dense layers -> 1 logit
   ("same place"; sigmoid + BCE). `compare(za, zb)` runs the head on every
@@ -31,6 +33,17 @@ from lcd_jax.models.deconvnet import Encoder, l2_normalize
 
 HEADS = ("concat", "embedding")
 DISTANCES = ("cosine", "euclidean", "mahalanobis")
+INPUT_NORMS = ("none", "standardize")
+BRANCH_FEATURES = ("code", "high")
+
+
+def standardize(x_BxHxWx1: jax.Array, spread: float = 0.25) -> jax.Array:
+  """Per image: zero mean, unit std, then scaled by `spread` around 0.5, so the
+  values stay in the autoencoder's [0, 1]-ish input range (its encoder can still initialise ours).
+  Removes a season's global brightness and contrast (snow, dusk)."""
+  mean = jnp.mean(x_BxHxWx1, axis=(1, 2, 3), keepdims=True)
+  std = jnp.std(x_BxHxWx1, axis=(1, 2, 3), keepdims=True)
+  return (x_BxHxWx1 - mean) / (std + 1e-2) * spread + 0.5
 
 
 def _dropout(module: nn.Module, x: jax.Array, rate: float, train: bool) -> jax.Array:
@@ -136,9 +149,15 @@ class SiameseNet(nn.Module):
   embed_dim: int = 128
   distance: str = "euclidean"
   dropout: float = 0.0
+  input_norm: str = "none"
+  activation: str = "elu"     # of the encoder's convs; must match an autoencoder it starts from
+  branch_feature: str = "code"  # code: the LCA code (seed 000); high: the pre-LCA maps
 
   @property
   def feature_dim(self) -> int:
+    if self.branch_feature == "high":
+      h, w = (int(v) // 2 ** len(self.stages) for v in self.input_size)
+      return int(self.stages[-1][-1]) * h * w
     return int(self.stages[-1][-1]) * int(self.lca_dim)
 
   def setup(self):
@@ -146,7 +165,7 @@ class SiameseNet(nn.Module):
     h, w = self.input_size
     if h % factor or w % factor:
       raise LcdError(f"model.input_size={h}x{w} must be divisible by {factor} ({len(self.stages)} pooling stages)")
-    self.encoder = Encoder(self.stages, self.lca_dim)
+    self.encoder = Encoder(self.stages, self.lca_dim, activation=self.activation)
     if self.head == "concat":
       self.head_module = ConcatHead(self.feature_dim, tuple(self.hidden), self.dropout, name="head")
     else:
@@ -154,9 +173,12 @@ class SiameseNet(nn.Module):
 
   def branch(self, x_BxHxWx1: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(f_BxD L2-normalised code, pre-LCA maps flattened)."""
+    if self.input_norm == "standardize":
+      x_BxHxWx1 = standardize(x_BxHxWx1)
     code, inter = self.encoder(x_BxHxWx1)
     b = code.shape[0]
-    return l2_normalize(code.reshape(b, -1)), inter["pre_lca"].reshape(b, -1)
+    high = inter["pre_lca"].reshape(b, -1)
+    return l2_normalize(high if self.branch_feature == "high" else code.reshape(b, -1)), high
 
   def __call__(self, x_BxHxWx1: jax.Array, train: bool = False) -> jax.Array:
     """Training descriptor: f (concat) or e (embedding), with dropout when `train`."""
@@ -211,10 +233,17 @@ def build_siamese(model_config) -> SiameseNet:
   require(distance in DISTANCES, f"config.model.distance={distance!r}: use one of {', '.join(DISTANCES)}")
   dropout = float(model_config.dropout)
   require(0.0 <= dropout < 1.0, f"config.model.dropout={dropout}: must be in [0, 1)")
+  input_norm = str(model_config.get("input_norm", "none"))  # absent in workdirs of older versions
+  require(input_norm in INPUT_NORMS, f"config.model.input_norm={input_norm!r}: use one of {', '.join(INPUT_NORMS)}")
+  branch_feature = str(model_config.get("branch_feature", "code"))
+  require(branch_feature in BRANCH_FEATURES,
+          f"config.model.branch_feature={branch_feature!r}: use one of {', '.join(BRANCH_FEATURES)}")
   hidden = _ints(model_config.hidden)
   require(len(hidden) >= 1 and min(hidden) > 0,
           f"config.model.hidden={model_config.hidden}: give the positive widths of the hidden dense layers")
   return SiameseNet(input_size=_ints(model_config.input_size),
                     stages=tuple(_ints(s) for s in model_config.stages),
                     lca_dim=int(model_config.lca_dim), head=head, hidden=hidden,
-                    embed_dim=int(model_config.embed_dim), distance=distance, dropout=dropout)
+                    embed_dim=int(model_config.embed_dim), distance=distance, dropout=dropout,
+                    input_norm=input_norm, activation=str(model_config.get("activation", "elu")),
+                    branch_feature=branch_feature)

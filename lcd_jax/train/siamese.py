@@ -14,6 +14,7 @@ touching the validation split. `finish` scores the validation split:
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import jax
@@ -31,6 +32,12 @@ from lcd_jax.train.autoencoder import to_model_input
 
 INITS = ("scratch", "autoencoder")
 PRETRAIN_SUBDIR = "pretrain"
+
+
+def _run_once_options() -> dict:
+  """jit options for code run once (initialisation): XLA:CPU's optimiser spends
+  ~40 s on the initialisers' random-number kernels; unoptimised they compile in ~3 s."""
+  return {"compiler_options": {"xla_backend_optimization_level": 0}} if jax.default_backend() == "cpu" else {}
 
 
 def _size(config) -> tuple[int, int]:
@@ -59,7 +66,8 @@ def split_datasets(config) -> tuple[Dataset, Dataset | None]:
   f = float(config.tune_fraction)
   if f <= 0:
     return ds, None
-  return ds.split("train", f), ds.split("val", f)
+  train, tune = ds.split("train", f), ds.split("val", f)
+  return train, dataclasses.replace(tune, name=f"{ds.name} tune slice (last {f:g})")
 
 
 def build_model(config):
@@ -71,15 +79,20 @@ def prepare(config):
   train_ds, tune_ds = split_datasets(config)
   size = _size(config)
   pool = image_io.resize(train_ds.all_images(), size)
-  relation = pair_data.build_relation(train_ds, int(config.pairs.neg_gap), images=pool)
-  return {"relation": relation, "train": train_ds, "tune": tune_ds}
+  relation = pair_data.build_relation(train_ds, int(config.pairs.neg_gap), images=pool,
+                                      positive_radius=int(config.pairs.positive_radius))
+  hard = float(config.pairs.hard_fraction)
+  neighbours = pair_data.confusable_neighbours(relation, 8) if config.loss == "triplet" and hard > 0 else None
+  return {"relation": relation, "neighbours": neighbours, "train": train_ds, "tune": tune_ds}
 
 
 def init_params(module, rng, config):
   h, w = _size(config)
   x = jnp.zeros((2, h, w, 1), jnp.float32)
-  # jitted: op-by-op initialisation compiles every layer separately (tens of seconds)
-  return jax.jit(lambda r: module.init(r, x, method="initialize")["params"])(rng)
+  init = lambda r: module.init(r, x, method="initialize")["params"]  # noqa: E731
+  if isinstance(rng, jax.core.Tracer):  # inside jax.eval_shape (restoring): shapes only, nothing compiles
+    return init(rng)
+  return jax.jit(init, **_run_once_options())(rng)
 
 
 # --------------------------------------------------------------------------- initialisation
@@ -97,17 +110,18 @@ def pretrain_config(config, n_train_frames: int | None = None):
     c.model.input_size = tuple(config.model.input_size)
     c.model.stages = tuple(tuple(s) for s in config.model.stages)
     c.model.lca_dim = int(config.model.lca_dim)
+    c.model.activation = str(config.model.activation)
   return c
 
 
-def encoder_params_from(init_dir: str):
-  """Encoder parameters of a trained workdir (autoencoder or Siamese)."""
+def encoder_source(init_dir: str):
+  """(model config, encoder params) of a trained workdir (autoencoder or Siamese)."""
   from lcd_jax import api
   model = api.load(init_dir)
   params = model.variables["params"]
   require("encoder" in params, f"{init_dir}: this workdir's model has no encoder to initialise from; "
                                "pass an autoencoder (configs/deconvnet_ae.py) workdir as --config.init_from")
-  return params["encoder"]
+  return model.config.model, params["encoder"]
 
 
 def load_encoder(params, encoder, source: str):
@@ -140,10 +154,27 @@ def warm_start(params, config, workdir: str | None = None):
     init_from = os.path.join(workdir, PRETRAIN_SUBDIR)
     train_ds, _ = split_datasets(config)
     train_and_evaluate(pretrain_config(config, train_ds.n_frames), init_from)
-  return load_encoder(params, encoder_params_from(init_from), init_from)
+  source, encoder = encoder_source(init_from)
+  theirs, ours = str(source.get("activation", "elu")), str(config.model.activation)
+  require(theirs == ours, f"{init_from}: its encoder uses activation {theirs}, this model {ours}; "
+                          f"set --config.model.activation={theirs}")
+  return load_encoder(params, encoder, init_from)
 
 
 # --------------------------------------------------------------------------- loss
+
+def cutout(rng: jax.Array, x_BxHxW: jax.Array, fraction: float) -> jax.Array:
+  """Per image, one rectangle of `fraction` of each side (anywhere) set to the image's mean:
+  the embedding must not hang on any one part of the view (seasons change parts of it)."""
+  b, h, w = x_BxHxW.shape
+  ch, cw = max(1, int(round(h * fraction))), max(1, int(round(w * fraction)))
+  k_y, k_x = jax.random.split(rng)
+  y0 = jax.random.randint(k_y, (b, 1, 1), 0, h - ch + 1)
+  x0 = jax.random.randint(k_x, (b, 1, 1), 0, w - cw + 1)
+  yy, xx = jnp.arange(h)[None, :, None], jnp.arange(w)[None, None, :]
+  box_BxHxW = (yy >= y0) & (yy < y0 + ch) & (xx >= x0) & (xx < x0 + cw)
+  return jnp.where(box_BxHxW, x_BxHxW.mean(axis=(1, 2), keepdims=True), x_BxHxW)
+
 
 def loss_fn(module, config):
   kind, margin, augment = config.loss, float(config.margin), config.augment
@@ -153,8 +184,11 @@ def loss_fn(module, config):
     x = to_model_input(x_BxHxW)[..., 0]
     if augment.enabled:
       from lcd_jax.data.preprocess import augment_batch
-      x = augment_batch(rng, x, brightness=float(augment.brightness), contrast=float(augment.contrast),
+      k_photo, k_cut = jax.random.split(rng)
+      x = augment_batch(k_photo, x, brightness=float(augment.brightness), contrast=float(augment.contrast),
                         shift=int(augment.shift))
+      if float(augment.cutout) > 0:
+        x = cutout(k_cut, x, float(augment.cutout))
     return x[..., None]
 
   def fn(params, batch, rng):
@@ -188,12 +222,22 @@ def loss_fn(module, config):
 def get_batch(data, config, step: int) -> dict:
   rel = data["relation"]
   seed, bs = int(config.seed), int(config.batch_size)
+  mirror = bool(config.augment.enabled and config.augment.mirror)
+  flips = np.random.default_rng([seed, int(step), 21])
   if config.loss == "triplet":
     k = int(config.pairs.per_group)
-    pk = pair_data.sample_pk(rel, bs // k, k, seed, step)
-    return {"x": rel.images[pk["items"]], "pos": pk["pos"], "neg": pk["neg"]}
+    pk = pair_data.sample_pk(rel, bs // k, k, seed, step, neighbours=data.get("neighbours"),
+                             hard_fraction=float(config.pairs.hard_fraction))
+    x = rel.images[pk["items"]]
+    if mirror:  # a mirrored place is a new place: flip whole groups, so positives stay aligned
+      x = np.where(np.repeat(flips.random(bs // k) < 0.5, k)[:, None, None], x[:, :, ::-1], x)
+    return {"x": x, "pos": pk["pos"], "neg": pk["neg"]}
   p = pair_data.sample_pairs(rel, bs, seed, step)
-  return {"a": rel.images[p["a"]], "b": rel.images[p["b"]], "label": p["label"]}
+  a, b = rel.images[p["a"]], rel.images[p["b"]]
+  if mirror:
+    f = (flips.random(bs) < 0.5)[:, None, None]
+    a, b = np.where(f, a[:, :, ::-1], a), np.where(f, b[:, :, ::-1], b)
+  return {"a": a, "b": b, "label": p["label"]}
 
 
 # --------------------------------------------------------------------------- evaluation

@@ -1,0 +1,346 @@
+"""`lcd bench`: speed of encoding, training, search, rendering and storage, in one run.
+
+Each section is a plain function `section(ctx) -> dict` whose keys are merged
+into the result; `SECTIONS` lists them in run order. To add one (e.g. the
+detector), write a function and append it to `SECTIONS`.
+
+Timing: wall clock (`time.perf_counter`), compilation excluded (one warm-up
+call first), the median over repeats; a figure and its reference (PyTorch, or
+the plain XLA implementation) are measured in alternating rounds in the same
+process, so that load from other processes hits both alike. The machine, its
+load average before and after, versions and batch sizes are recorded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from typing import Callable
+
+import numpy as np
+
+from lcd_jax.io_utils import atomic_write_json
+
+IMAGE_SIZE = (96, 336)
+ENCODE_BATCH = 256
+TRAIN_BATCH = 32      # configs/deconvnet_ae.py batch_size
+SEARCH_DIM = 200      # the default descriptor: 5 channels x lca_dim 40
+SEARCH_K = 10
+SEARCH_SIZES = (10_000, 100_000, 1_000_000)
+
+
+@dataclasses.dataclass
+class Context:
+  """What the sections share: options, a log, the model (built once) and earlier results."""
+  quick: bool = False
+  log: Callable[[str], None] = print
+  results: dict = dataclasses.field(default_factory=dict)
+  _model: tuple | None = None
+
+  def repeats(self, full: int, quick: int) -> int:
+    return quick if self.quick else full
+
+  def model(self):
+    """(module, variables) of the default autoencoder (seed 002 layers), random weights, seed 0."""
+    if self._model is None:
+      import jax
+      import jax.numpy as jnp
+      from lcd_jax.models.deconvnet import DeconvNetAE
+      module = DeconvNetAE(input_size=IMAGE_SIZE)
+      variables = module.init(jax.random.key(0), jnp.zeros((1,) + IMAGE_SIZE + (1,), jnp.float32))
+      self._model = (module, jax.device_get(variables))
+    return self._model
+
+
+def _images(n: int, seed: int = 0) -> np.ndarray:
+  return np.random.default_rng(seed).integers(0, 256, (n,) + IMAGE_SIZE, dtype=np.uint8)
+
+
+def _median_time(fn: Callable[[], object], repeats: int) -> float:
+  times = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    fn()
+    times.append(time.perf_counter() - t0)
+  return float(np.median(times))
+
+
+def _alternate(fns: dict, rounds: int, per_round: int = 1) -> dict:
+  """Median seconds per call of each fn, measured in alternating rounds (A B A B ...)."""
+  times = {k: [] for k in fns}
+  for _ in range(rounds):
+    for k, fn in fns.items():
+      times[k].append(_median_time(fn, per_round))
+  return {k: float(np.median(v)) for k, v in times.items()}
+
+
+def _torch_or_none(ctx: Context, what: str):
+  from lcd_jax.bench import torch_reference
+  if not torch_reference.available():
+    ctx.log(f"  {what}: PyTorch reference skipped (torch not installed: pip install 'lcd_jax[bench]')")
+    return None
+  import torch
+  return torch
+
+
+# ----------------------------------------------------------------------------- sections
+
+def encode(ctx: Context) -> dict:
+  """Descriptors of 96x336 frames: batch-256 throughput and batch-1 latency, lcd_jax vs PyTorch."""
+  import jax
+  import lcd_jax
+  module, variables = ctx.model()
+  images = _images(ENCODE_BATCH)
+  fast = jax.jit(lambda v, x: lcd_jax.encode(module, v, x))
+  plain_module = module.clone(impl="plain")
+  plain = jax.jit(lambda v, x: lcd_jax.encode(plain_module, v, x))
+  one = images[:1]
+  z = np.asarray(fast(variables, images))                   # compile + warm up
+  np.asarray(plain(variables, images))
+  fast(variables, one).block_until_ready()
+  fns = {"lcd_jax": lambda: fast(variables, images).block_until_ready(),
+         "plain_xla": lambda: plain(variables, images).block_until_ready()}
+  lat = {"lcd_jax": lambda: fast(variables, one).block_until_ready()}
+  torch = _torch_or_none(ctx, "encode")
+  out = {"batch_size": ENCODE_BATCH, "image_size": list(IMAGE_SIZE)}
+  if torch is not None:
+    from lcd_jax.bench import torch_reference
+    ref = torch_reference.build(variables["params"], module.stages, module.input_size, module.activation)
+    ref.eval()
+
+    def run_ref(x_u8):
+      with torch.no_grad():
+        return ref.describe(torch.from_numpy(x_u8[:, None]).float() / 255.0)
+
+    zt = run_ref(images).numpy()
+    out["max_abs_diff_vs_reference"] = float(np.abs(zt - z).max())
+    fns["reference"] = lambda: run_ref(images)
+    lat["reference"] = lambda: run_ref(one)
+    out["torch_threads"] = torch.get_num_threads()
+  t = _alternate(fns, ctx.repeats(7, 3))
+  n_lat = ctx.repeats(60, 15)
+  tl = _alternate(lat, n_lat)
+  out["images_per_s"] = ENCODE_BATCH / t["lcd_jax"]
+  out["plain_xla_images_per_s"] = ENCODE_BATCH / t["plain_xla"]
+  out["latency_ms"] = 1e3 * tl["lcd_jax"]
+  if "reference" in t:
+    out["reference_images_per_s"] = ENCODE_BATCH / t["reference"]
+    out["ratio"] = out["images_per_s"] / out["reference_images_per_s"]
+    out["reference_latency_ms"] = 1e3 * tl["reference"]
+  return {"encode": out}
+
+
+def train_step(ctx: Context) -> dict:
+  """One autoencoder step (MSE reconstruction, Adam) on a batch of 32, lcd_jax vs PyTorch."""
+  import jax
+  import ml_collections
+  import optax
+  from lcd_jax.train import autoencoder
+  from lcd_jax.train.state import TrainState
+  from lcd_jax.train.step import jit_train_step
+  module, variables = ctx.model()
+  images = _images(TRAIN_BATCH, seed=1)
+  cfg = ml_collections.ConfigDict({"loss": "mse", "augment": {"enabled": False}})
+  step = jit_train_step(autoencoder.loss_fn(module, cfg))
+  holder = {"state": TrainState.create(apply_fn=module.apply, params=variables["params"], tx=optax.adam(1e-3))}
+  rng = jax.random.key(0)
+  batch = {"image": jax.device_put(images)}
+
+  def run_jax():
+    holder["state"], metrics = step(holder["state"], batch, rng)
+    metrics["loss"].block_until_ready()
+
+  run_jax()
+  fns = {"lcd_jax": run_jax}
+  out = {"batch_size": TRAIN_BATCH, "image_size": list(IMAGE_SIZE), "optimizer": "adam(1e-3)", "loss": "mse"}
+  torch = _torch_or_none(ctx, "train_step")
+  if torch is not None:
+    from lcd_jax.bench import torch_reference
+    ref = torch_reference.build(variables["params"], module.stages, module.input_size, module.activation)
+    opt = torch.optim.Adam(ref.parameters(), lr=1e-3)
+
+    def run_ref():
+      x = torch.from_numpy(images[:, None]).float() / 255.0
+      opt.zero_grad()
+      loss = torch.mean((ref(x) - x) ** 2)
+      loss.backward()
+      opt.step()
+
+    run_ref()
+    fns["reference"] = run_ref
+  t = _alternate(fns, ctx.repeats(7, 3), per_round=ctx.repeats(2, 1))
+  out["images_per_s"] = TRAIN_BATCH / t["lcd_jax"]
+  if "reference" in t:
+    out["reference_images_per_s"] = TRAIN_BATCH / t["reference"]
+    out["ratio"] = out["images_per_s"] / out["reference_images_per_s"]
+  return {"train_step": out}
+
+
+def _unit_rows(n: int, d: int, seed: int) -> np.ndarray:
+  rng = np.random.default_rng(seed)
+  out = np.empty((n, d), np.float32)
+  for i in range(0, n, 100_000):   # in blocks: bounded temporaries
+    z = rng.standard_normal((min(100_000, n - i), d), dtype=np.float32)
+    out[i:i + len(z)] = z / np.linalg.norm(z, axis=1, keepdims=True)
+  return out
+
+
+def search(ctx: Context) -> dict:
+  """Top-10 inner-product search over random unit 200-D descriptors: batched queries/s and
+  ms for one query, per database size and backend."""
+  from lcd_jax import index as index_mod
+  sizes = SEARCH_SIZES[:2] if ctx.quick else SEARCH_SIZES
+  backends = [("exact", {})]
+  if not ctx.quick:
+    backends += [("exact-float16", {"dtype": "float16"}), ("exact-int8", {"dtype": "int8"})]
+  try:
+    index_mod._import_faiss()
+    backends.append(("faiss", None))
+  except Exception as e:  # LcdError when faiss-cpu is missing
+    ctx.log(f"  search: FAISS skipped ({e})")
+  n_batch = 64 if ctx.quick else 256
+  rows = []
+  for n in sizes:
+    db = _unit_rows(n, SEARCH_DIM, seed=2)
+    queries = _unit_rows(n_batch, SEARCH_DIM, seed=3)
+    reference_ids = None
+    for name, kw in backends:
+      idx = index_mod.FaissIndex(SEARCH_DIM) if kw is None else index_mod.ExactIndex(SEARCH_DIM, **kw)
+      idx.add(db)
+      _, ids = idx.search(queries, SEARCH_K)                  # warm-up (compiles, uploads)
+      idx.search(queries[:1], SEARCH_K)
+      if reference_ids is None:
+        reference_ids = ids
+      t_batch = _median_time(lambda: idx.search(queries, SEARCH_K), ctx.repeats(5, 2))
+      singles = []
+      for i in range(ctx.repeats(30, 8)):
+        q = queries[i % n_batch][None]
+        t0 = time.perf_counter()
+        idx.search(q, SEARCH_K)
+        singles.append(time.perf_counter() - t0)
+      row = {"db_size": n, "backend": name, "queries_per_s": n_batch / t_batch,
+             "ms_per_query": 1e3 * float(np.median(singles)), "batch": n_batch, "k": SEARCH_K,
+             "dim": SEARCH_DIM, "top1_agreement": float(np.mean(ids[:, 0] == reference_ids[:, 0]))}
+      rows.append(row)
+      ctx.log(f"  search {name:14s} n={n:>9,}: {row['queries_per_s']:10.1f} queries/s batched, "
+              f"{row['ms_per_query']:8.2f} ms per single query")
+      del idx
+    del db
+  return {"search": rows}
+
+
+def render(ctx: Context) -> dict:
+  """Frames per second of the procedural world's jitted renderer."""
+  try:
+    from lcd_jax.data.world import measure_render_speed
+  except ImportError as e:
+    ctx.log(f"  render: skipped (lcd_jax.data.world.measure_render_speed is missing: {e})")
+    return {}
+  batch = 64 if ctx.quick else 256
+  fps = float(measure_render_speed(IMAGE_SIZE, batch=batch, seconds=1.0 if ctx.quick else 3.0))
+  return {"render": {"frames_per_s": fps, "batch_size": batch, "image_size": list(IMAGE_SIZE)}}
+
+
+def storage(ctx: Context) -> dict:
+  """Bytes per stored frame as the detector keeps them: the descriptor (Data(L), every frame)
+  and the high-dimensional feature (Data(H), key frames), float32."""
+  import lcd_jax
+  module, variables = ctx.model()
+  f = lcd_jax.features(module, variables, _images(1))
+  d_low, d_high = int(f["low"].shape[1]), int(f["high"].shape[1])
+  low, high = 4 * d_low, 4 * d_high
+  return {"bytes_per_frame": low + high,
+          "bytes_per_frame_detail": {"descriptor": low, "high_feature": high, "descriptor_dim": d_low,
+                                     "high_dim": d_high, "dtype": "float32",
+                                     "high_feature_int8_index": d_high + 4, "high_feature_float16_index": 2 * d_high}}
+
+
+SECTIONS = (encode, train_step, search, render, storage)
+
+
+# ----------------------------------------------------------------------------- run, record, print
+
+def machine_info() -> dict:
+  import jax
+  info = {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
+          "jax_devices": [str(d) for d in jax.devices()], "jax_backend": jax.default_backend()}
+  try:
+    with open("/proc/cpuinfo") as f:
+      names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
+    info["cpu"] = names[0] if names else platform.processor()
+  except OSError:
+    info["cpu"] = platform.processor()
+  if hasattr(os, "getloadavg"):
+    info["load_average_start"] = [round(v, 2) for v in os.getloadavg()]
+  return info
+
+
+def versions() -> dict:
+  out = {}
+  for name in ("jax", "jaxlib", "flax", "optax", "numpy", "torch", "faiss"):
+    try:
+      mod = __import__(name)
+      out[name] = getattr(mod, "__version__", "?")
+    except ImportError:
+      out[name] = None
+  return out
+
+
+def run(quick: bool = False, sections=SECTIONS, log: Callable[[str], None] = print) -> dict:
+  """Runs the sections in order and returns the result dict (see `lcd bench --help`)."""
+  ctx = Context(quick=quick, log=log)
+  ctx.results.update({"machine": machine_info(), "quick": bool(quick)})
+  for section in sections:
+    log(f"[bench] {section.__name__} ...")
+    t0 = time.perf_counter()
+    ctx.results.update(section(ctx))
+    log(f"[bench] {section.__name__} done in {time.perf_counter() - t0:.1f} s")
+  if hasattr(os, "getloadavg"):
+    ctx.results["machine"]["load_average_end"] = [round(v, 2) for v in os.getloadavg()]
+  ctx.results["versions"] = versions()
+  return ctx.results
+
+
+def _fmt(v) -> str:
+  if isinstance(v, float):
+    return f"{v:,.3g}" if abs(v) < 100 else f"{v:,.0f}"
+  return str(v)
+
+
+def format_table(results: dict) -> str:
+  """A readable summary: one line per figure, the search rows as a table."""
+  lines = []
+  m = results.get("machine", {})
+  lines.append(f"machine: {m.get('cpu')} x{m.get('cpu_count')} | devices {', '.join(m.get('jax_devices', []))} "
+               f"| load avg {m.get('load_average_start')} -> {m.get('load_average_end')}")
+  v = results.get("versions", {})
+  lines.append("versions: " + ", ".join(f"{k} {val}" for k, val in v.items() if val))
+  for key, val in results.items():
+    if key in ("machine", "versions", "quick"):
+      continue
+    if isinstance(val, list) and val and isinstance(val[0], dict):
+      cols = list(val[0])
+      widths = [max(len(c), *(len(_fmt(r.get(c, ""))) for r in val)) for c in cols]
+      lines.append(f"{key}:")
+      lines.append("  " + "  ".join(c.rjust(w) for c, w in zip(cols, widths)))
+      for r in val:
+        lines.append("  " + "  ".join(_fmt(r.get(c, "")).rjust(w) for c, w in zip(cols, widths)))
+    elif isinstance(val, dict):
+      lines.append(f"{key}: " + ", ".join(f"{k}={_fmt(x)}" for k, x in val.items()))
+    else:
+      lines.append(f"{key}: {_fmt(val)}")
+  return "\n".join(lines)
+
+
+def write_json(path: str, results: dict) -> None:
+  atomic_write_json(path, results)
+
+
+if __name__ == "__main__":  # python -m lcd_jax.bench.bench [--quick]
+  res = run(quick="--quick" in sys.argv)
+  print(format_table(res))
+  print(json.dumps(res)[:200])

@@ -1,0 +1,378 @@
+"""Fast kernels for the DeconvNet's tiny 3x3 convolutions on CPU (channel-major, batch-minor).
+
+XLA:CPU runs a generic convolution with 1-8 channels at a few percent of the
+machine's peak. Here a stage is kept as one (C, H, W, B) array per batch tile
+(B = up to 16 images, innermost, so every pixel is one or two SIMD vectors), and
+a 3x3 convolution is, for each output channel, a sum of 9 x C_in shifted slices
+times scalar weights: one vectorised loop with fused multiply-adds. The output
+channels are the iterations of a `lax.scan`, which is what keeps XLA from
+fusing a layer into each of its consumers (recomputing it up to 9 times) and
+lets each channel be written in place. Partial sums are kept in `n_acc`
+accumulators so the adds do not wait on each other. Tiles of the batch go
+through `lax.map`, so one tile's activations stay in cache.
+
+The numbers equal `nn.Conv` / `nn.ConvTranspose` (stride 1, SAME) up to float
+summation order; pooling switches and their gradient routing equal
+`switch_pool.max_pool_with_switches` / `unpool` exactly (tests in
+tests/test_fast_encoder.py). Everything is plain jnp: jit, grad and vmap work.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+
+N_ACC = 5  # independent partial sums per output (measured: 1 -> 1.45x slower, 3-5 best on AVX2)
+
+
+def _exp_nonpos(x: jax.Array) -> jax.Array:
+  """exp(x) for float32 x <= 0: Cephes expf (Cody-Waite reduction, degree-5 polynomial), within
+  1e-7 relative; plain multiply-adds that vectorise inside the conv loop (XLA's expm1 halved its speed)."""
+  x = jnp.maximum(x, -87.0)
+  fx = jnp.floor(x * 1.44269504088896341 + 0.5)
+  r = x - fx * 0.693359375 + fx * 2.12194440e-4
+  p = jnp.float32(1.9875691500e-4)
+  for c in (1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1):
+    p = p * r + c
+  y = p * (r * r) + r + 1.0
+  scale = jax.lax.bitcast_convert_type((fx.astype(jnp.int32) + 127) << 23, jnp.float32)  # 2 ** fx
+  return y * scale
+
+
+@jax.custom_jvp
+def elu(x: jax.Array) -> jax.Array:
+  """`nn.elu` (alpha 1) within 1.2e-7 absolute, computed as exp(x) - 1 for x <= 0."""
+  return jnp.where(x > 0, x, _exp_nonpos(jnp.minimum(x, 0.0)) - 1.0)
+
+
+@elu.defjvp
+def _elu_jvp(primals, tangents):
+  (x,), (t,) = primals, tangents
+  y = elu(x)
+  return y, t * jnp.where(x > 0, 1.0, y + 1.0)   # d elu = exp(x) = y + 1 below 0: no second exp
+
+
+
+
+# name -> (activation, its derivative as a function of the activation's OUTPUT y). For all three,
+# y > 0 exactly when the input is > 0, so the backward pass needs only y, not the pre-activation.
+ACTIVATIONS = {
+    None: (lambda y: y, None),
+    "relu": (jax.nn.relu, lambda y: (y > 0).astype(y.dtype)),
+    "elu": (elu, lambda y: jnp.where(y > 0, 1.0, y + 1.0)),
+    "leaky_relu": (lambda x: jax.nn.leaky_relu(x, 0.1), lambda y: jnp.where(y > 0, 1.0, 0.1)),
+}
+
+
+def _pad_hw(x):
+  return jnp.pad(x, ((0, 0), (1, 1), (1, 1)) + ((0, 0),) * (x.ndim - 3))
+
+
+def _partial_sums(terms, n_acc):
+  """Sum of `terms` (in order) through n_acc interleaved partial sums, combined pairwise."""
+  accs = [None] * n_acc
+  for j, term in enumerate(terms):
+    a = j % n_acc
+    accs[a] = term if accs[a] is None else accs[a] + term
+  accs = [a for a in accs if a is not None]
+  while len(accs) > 1:  # pairwise, so the combining adds are independent too
+    accs = [accs[i] + accs[i + 1] if i + 1 < len(accs) else accs[i] for i in range(0, len(accs), 2)]
+  return accs[0]
+
+
+def _conv_scan(x_CxHxWxB, kernel_3x3xIxO, bias_O, act, n_acc):
+  c_in, h, w = x_CxHxWxB.shape[:3]
+  xp = _pad_hw(x_CxHxWxB)
+  k_Ox3x3xI = jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2))
+
+  def one_channel(_, kb):
+    k_3x3xI, b = kb
+    terms = [k_3x3xI[dy, dx, ci] * xp[ci, dy:dy + h, dx:dx + w]
+             for dy in range(3) for dx in range(3) for ci in range(c_in)]
+    return None, act(_partial_sums(terms, n_acc) + b)
+
+  _, y_OxHxWxB = jax.lax.scan(one_channel, None, (k_Ox3x3xI, bias_O))
+  return y_OxHxWxB
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _conv(x, kernel, bias, activation, n_acc):
+  return _conv_scan(x, kernel, bias, ACTIVATIONS[activation][0], n_acc)
+
+
+def _conv_fwd(x, kernel, bias, activation, n_acc):
+  y = _conv_scan(x, kernel, bias, ACTIVATIONS[activation][0], n_acc)
+  return y, (x, kernel, y)
+
+
+def _conv_bwd(activation, n_acc, res, g_OxHxWxB):
+  x, kernel, y = res
+  d_act = ACTIVATIONS[activation][1]
+  gz = g_OxHxWxB if d_act is None else g_OxHxWxB * d_act(y)
+  c_in = x.shape[0]
+  # Input gradient: the same kind of conv, of gz with the flipped, channel-swapped kernel.
+  k_flip = jnp.transpose(kernel[::-1, ::-1], (0, 1, 3, 2))
+  gx = _conv_scan(gz, k_flip, jnp.zeros((c_in,), gz.dtype), ACTIVATIONS[None][0], n_acc)
+  # Kernel gradient: a convolution of x (C_in as batch, the tile's images as features) with gz as
+  # an H x W kernel, giving the 3 x 3 taps; 3-5x faster here than 9 small matrix products. gz goes
+  # in as HWIO explicitly: given as OHWI inside the tile loop, XLA emits a naive loop 3.5x slower.
+  gk = jax.lax.conv_general_dilated(x, jnp.transpose(gz, (1, 2, 3, 0)), (1, 1), ((1, 1), (1, 1)),
+                                    dimension_numbers=("NHWC", "HWIO", "NHWC"))   # (C_in, 3, 3, C_out)
+  gk = jnp.transpose(gk, (1, 2, 0, 3))
+  gb = jnp.sum(gz, axis=tuple(range(1, gz.ndim)))
+  return gx, gk, gb
+
+
+_conv.defvjp(_conv_fwd, _conv_bwd)
+
+
+def conv3x3(x_CxHxWxB: jax.Array, kernel_3x3xIxO: jax.Array, bias_O: jax.Array,
+            activation: str | None = None, n_acc: int = N_ACC) -> jax.Array:
+  """Cross-correlation with zero padding 1 (= `nn.Conv(O, (3, 3), padding=1)` and
+  `nn.ConvTranspose(O, (3, 3), padding="SAME")` with the same kernel), then the named activation.
+
+  x is one batch tile, (C_in, H, W, B). Its gradient is written out (custom VJP): the input
+  gradient is another shifted-slice conv, the kernel gradient one XLA convolution; differentiating
+  the scan itself was 2x slower than XLA's plain convolution."""
+  if x_CxHxWxB.ndim != 4:
+    raise ValueError(f"conv3x3 takes one (C, H, W, B) tile, got shape {x_CxHxWxB.shape}")
+  if activation not in ACTIVATIONS:
+    raise ValueError(f"activation {activation!r}: use one of {', '.join(str(a) for a in ACTIVATIONS)}")
+  return _conv(x_CxHxWxB, kernel_3x3xIxO, bias_O, activation, n_acc)
+
+
+def _conv_pool_scan(x_CxHxWxB, kernel_3x3xIxO, bias_O, act, n_acc):
+  """conv3x3 + act + 2x2 switch pool in one pass per output channel, without the full-size output:
+  the 4 window positions are 4 stride-2 convolutions, and as act is monotonic,
+  max_i act(a_i + b) = act(max_i a_i + b) (exactly), so one activation per pooled value."""
+  c_in, h, w = x_CxHxWxB.shape[:3]
+  h2, w2 = h // 2, w // 2
+  xp = _pad_hw(x_CxHxWxB)
+  k_Ox3x3xI = jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2))
+
+  def one_channel(_, kb):
+    k_3x3xI, b = kb
+    phases = []
+    for py in range(2):
+      for px in range(2):
+        terms = [k_3x3xI[dy, dx, ci] * xp[ci, py + dy:py + dy + 2 * h2:2, px + dx:px + dx + 2 * w2:2]
+                 for dy in range(3) for dx in range(3) for ci in range(c_in)]
+        phases.append(_partial_sums(terms, n_acc))
+    m = jnp.maximum(jnp.maximum(phases[0], phases[1]), jnp.maximum(phases[2], phases[3]))
+    pooled = act(m + b)
+    # Switches from the activated values, as the plain pool sees them (ties after the activation).
+    v = [act(p + b) for p in phases]
+    sw = jnp.where(v[0] == pooled, 0.0, jnp.where(v[1] == pooled, 1.0, jnp.where(v[2] == pooled, 2.0, 3.0)))
+    return None, (pooled, sw.astype(jnp.int8))
+
+  _, (pooled, sw) = jax.lax.scan(one_channel, None, (k_Ox3x3xI, bias_O))
+  return pooled, sw
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _conv_pool(x, kernel, bias, activation, n_acc):
+  return _conv_pool_scan(x, kernel, bias, ACTIVATIONS[activation][0], n_acc)
+
+
+def _conv_pool_fwd(x, kernel, bias, activation, n_acc):
+  # Under differentiation: the full-size output is needed for the backward pass anyway.
+  y = _conv_scan(x, kernel, bias, ACTIVATIONS[activation][0], n_acc)
+  pooled, sw = _pool(y)
+  return (pooled, sw), (x, kernel, y, sw)
+
+
+def _conv_pool_bwd(activation, n_acc, res, g):
+  x, kernel, y, sw = res
+  return _conv_bwd(activation, n_acc, (x, kernel, y), _unpool(g[0], sw))
+
+
+_conv_pool.defvjp(_conv_pool_fwd, _conv_pool_bwd)
+
+
+def conv3x3_pool(x_CxHxWxB: jax.Array, kernel_3x3xIxO: jax.Array, bias_O: jax.Array,
+                 activation: str | None = None, n_acc: int = N_ACC) -> tuple[jax.Array, jax.Array]:
+  """`max_pool_with_switches(conv3x3(x, kernel, bias, activation))`, fused when not differentiated."""
+  if x_CxHxWxB.ndim != 4 or x_CxHxWxB.shape[1] % 2 or x_CxHxWxB.shape[2] % 2:
+    raise ValueError(f"conv3x3_pool takes one (C, H, W, B) tile with even H and W, got {x_CxHxWxB.shape}")
+  if activation not in ACTIVATIONS:
+    raise ValueError(f"activation {activation!r}: use one of {', '.join(str(a) for a in ACTIVATIONS)}")
+  return _conv_pool(x_CxHxWxB, kernel_3x3xIxO, bias_O, activation, n_acc)
+
+
+def _quarters(x_CxHxWxB):
+  """The four elements of every 2x2 window, in switch order (row-major)."""
+  return [x_CxHxWxB[:, 0::2, 0::2], x_CxHxWxB[:, 0::2, 1::2], x_CxHxWxB[:, 1::2, 0::2], x_CxHxWxB[:, 1::2, 1::2]]
+
+
+def _select_by_switch(q, sw_f32):
+  return jnp.where(sw_f32 == 0, q[0], jnp.where(sw_f32 == 1, q[1], jnp.where(sw_f32 == 2, q[2], q[3])))
+
+
+def _pool(x_CxHxWxB):
+  q = _quarters(x_CxHxWxB)
+  m = jnp.maximum(jnp.maximum(q[0], q[1]), jnp.maximum(q[2], q[3]))
+  # Compared as float32 (int8 lanes cost 3x here); the max equals the switch element exactly.
+  sw = jnp.where(q[0] == m, 0.0, jnp.where(q[1] == m, 1.0, jnp.where(q[2] == m, 2.0, 3.0)))
+  return m, sw.astype(jnp.int8)
+
+
+@jax.custom_vjp
+def _pool_vjp(x):
+  return _pool(x)
+
+
+def _pool_fwd(x):
+  pooled, sw = _pool(x)
+  return (pooled, sw), sw
+
+
+def _pool_bwd(sw, g):
+  return (_unpool(g[0], sw),)   # the gradient goes to the switch element only, as in the plain pool
+
+
+_pool_vjp.defvjp(_pool_fwd, _pool_bwd)
+
+
+def max_pool_with_switches(x_CxHxWxB: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """2x2 stride-2 max pool on (C, H, W, ...) with switches 0..3 (row-major in the window, first max wins)."""
+  h, w = x_CxHxWxB.shape[1:3]
+  if h % 2 or w % 2:
+    raise ValueError(f"max_pool_with_switches needs even height and width, got {h}x{w}")
+  return _pool_vjp(x_CxHxWxB)
+
+
+def _unpool(y_Cxhxwx, sw_Cxhxwx):
+  c, h, w = y_Cxhxwx.shape[:3]
+  rest = y_Cxhxwx.shape[3:]
+  pos = (2 * jnp.arange(2, dtype=jnp.float32)[:, None] + jnp.arange(2, dtype=jnp.float32)[None, :])
+  pos = pos.reshape((1, 1, 2, 1, 2) + (1,) * len(rest))
+  sw = sw_Cxhxwx.astype(jnp.float32)[:, :, None, :, None]
+  out = jnp.where(sw == pos, y_Cxhxwx[:, :, None, :, None], jnp.zeros((), y_Cxhxwx.dtype))
+  return out.reshape((c, 2 * h, 2 * w) + rest)
+
+
+@jax.custom_vjp
+def _unpool_vjp(y, sw):
+  return _unpool(y, sw)
+
+
+def _unpool_fwd(y, sw):
+  return _unpool(y, sw), sw
+
+
+def _unpool_bwd(sw, g):
+  return _select_by_switch(_quarters(g), sw.astype(jnp.float32)), None
+
+
+_unpool_vjp.defvjp(_unpool_fwd, _unpool_bwd)
+
+
+def unpool(y_Cxhxwx: jax.Array, sw_Cxhxwx: jax.Array) -> jax.Array:
+  """Inverse routing of the pool: (C, h, w, ...) -> (C, 2h, 2w, ...), zeros off-switch."""
+  if y_Cxhxwx.shape != sw_Cxhxwx.shape:
+    raise ValueError(f"unpool: values {y_Cxhxwx.shape} and switches {sw_Cxhxwx.shape} differ in shape")
+  return _unpool_vjp(y_Cxhxwx, sw_Cxhxwx)
+
+
+# ----------------------------------------------------------------------------- layout
+
+def to_cmajor(x_BxHxWxC: jax.Array) -> jax.Array:
+  return jnp.transpose(x_BxHxWxC, (3, 1, 2, 0))
+
+
+def from_cmajor(x_CxHxWxB: jax.Array) -> jax.Array:
+  return jnp.transpose(x_CxHxWxB, (3, 1, 2, 0))
+
+
+def tiled(fn: Callable, tile: int, args_B, args_T=()):
+  """Runs `fn(tile_of_args_B, tile_of_args_T) -> (out_B, out_T)` over batch tiles of `tile`.
+
+  args_B: pytree of arrays with the batch leading (padded to a multiple of `tile`);
+  args_T: pytree already stacked per tile, (n_tiles, ...) (e.g. an earlier call's out_T).
+  Returns (out_B with the batch leading, out_T stacked (n_tiles, ...))."""
+  b = jax.tree.leaves(args_B)[0].shape[0]
+  if b <= tile:
+    out_b, out_t = fn(args_B, jax.tree.map(lambda a: a[0], args_T))
+    return out_b, jax.tree.map(lambda a: a[None], out_t)
+  n = -(-b // tile)
+  pad = n * tile - b
+
+  def split(a):
+    if pad:
+      a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)])
+    return a.reshape((n, tile) + a.shape[1:])
+
+  out_b, out_t = jax.lax.map(lambda xs: fn(*xs), (jax.tree.map(split, args_B), args_T))
+  return jax.tree.map(lambda a: a.reshape((n * tile,) + a.shape[2:])[:b], out_b), out_t
+
+
+# ----------------------------------------------------------------------------- the DeconvNet's two halves
+
+def encoder_tile(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Sequence[Sequence[int]],
+                 activation: str, x_BxHxWx1: jax.Array, _=None) -> tuple[dict, dict]:
+  """Conv stages with switch pooling on one tile. Returns (NHWC maps conv{n}, pool{s}, switches,
+  {"switches": the switches in this module's (C, h, w, B) layout, for `decoder_tile`})."""
+  out, switches, switches_c = {}, [], []
+  x = to_cmajor(x_BxHxWx1)
+  n = 0
+  for s, widths in enumerate(stages):
+    for j in range(len(widths)):
+      kernel, bias = convs[n]
+      n += 1
+      if j + 1 < len(widths):
+        x = conv3x3(x, kernel, bias, activation)
+        out[f"conv{n}"] = from_cmajor(x)
+      else:
+        # The full-size map is computed again only if someone uses it (else XLA drops it).
+        out[f"conv{n}"] = from_cmajor(conv3x3(x, kernel, bias, activation))
+        x, sw = conv3x3_pool(x, kernel, bias, activation)
+    switches_c.append(sw)
+    switches.append(from_cmajor(sw))
+    out[f"pool{s + 1}"] = from_cmajor(x)
+  out["switches"] = tuple(switches)
+  return out, {"switches": tuple(switches_c)}
+
+
+def decoder_tile(deconvs: Sequence[tuple[jax.Array, jax.Array]], stages: Sequence[Sequence[int]],
+                 activation: str, args_B, args_T) -> tuple[dict, dict]:
+  """Unpool + 3x3 convs mirroring the encoder on one tile; the last conv has no activation.
+
+  args_B: (x_Bxhxwxc NHWC, NHWC switches or None); args_T: {"switches": (C, h, w, B) switches} or {}."""
+  x_nhwc, switches_nhwc = args_B
+  switches = args_T["switches"] if args_T else tuple(to_cmajor(s) for s in switches_nhwc)
+  out = {}
+  x = to_cmajor(x_nhwc)
+  n_total = len(deconvs)
+  j = 0
+  for s in reversed(range(len(stages))):
+    x = unpool(x, switches[s])
+    out[f"unpool{len(stages) - s}"] = from_cmajor(x)
+    for _ in stages[s]:
+      kernel, bias = deconvs[j]
+      j += 1
+      x = conv3x3(x, kernel, bias, activation if j < n_total else None)
+      out[f"deconv{j}"] = from_cmajor(x)
+  return out, {}
+
+
+def conv_widths(stages: Sequence[Sequence[int]], in_channels: int = 1) -> list[tuple[int, int]]:
+  """(in, out) channels of every encoder conv."""
+  widths, c = [], in_channels
+  for stage in stages:
+    for wd in stage:
+      widths.append((c, int(wd)))
+      c = int(wd)
+  return widths
+
+
+def fast_is_better(stages: Sequence[Sequence[int]], max_macs_per_pixel: int = 9 * 512) -> bool:
+  """The shifted-slice convs win while every conv has few multiply-adds per pixel (9 x in x out);
+  wide layers go to XLA's own convolution."""
+  return all(9 * ci * co <= max_macs_per_pixel for ci, co in conv_widths(stages))
+
+
+__all__ = ["conv3x3", "conv3x3_pool", "max_pool_with_switches", "unpool", "tiled", "encoder_tile", "decoder_tile",
+           "conv_widths", "fast_is_better", "to_cmajor", "from_cmajor", "N_ACC"]

@@ -1,0 +1,302 @@
+"""Siamese model, pair / triplet sampling, encoder warm start and one short training run."""
+
+import json
+import os
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lcd_jax
+from lcd_jax import checkpoint
+from lcd_jax.config_utils import apply_overrides, load_config, placeholder_free
+from lcd_jax.data import pairs
+from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
+from lcd_jax.errors import LcdError
+from lcd_jax.models.siamese import build_siamese
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SIAMESE = os.path.join(REPO, "configs", "siamese.py")
+AE = os.path.join(REPO, "configs", "deconvnet_ae.py")
+TINY = {"model.input_size": (16, 32), "model.stages": ((2,), (4,)), "model.lca_dim": 4,
+        "model.hidden": (8, 4, 4), "model.embed_dim": 8}
+
+
+def tiny_nordland(path, n=40, seed=0):
+  """A Nordland-layout npz: summer / winter runs of n frame-aligned 16x32 places."""
+  rng = np.random.default_rng(seed)
+  summer = np.repeat(np.repeat(rng.random((n, 4, 8)), 4, axis=1), 4, axis=2)
+  winter = np.clip(0.6 * summer + 0.3 + 0.05 * rng.standard_normal(summer.shape), 0, 1)
+  np.savez(path, summer=(summer * 255).astype(np.uint8), winter=(winter * 255).astype(np.uint8),
+           frame=np.arange(n))
+  return str(path)
+
+
+def cross_dataset(n=30):
+  frames = np.zeros((n, 8, 8), np.uint8)
+  idx = np.arange(n)
+  return Dataset(name="x", protocol=CROSS_TRAVERSAL, frames=frames, queries=frames.copy(),
+                 gt=np.abs(idx[:, None] - idx[None, :]) <= 1, tolerance=0)
+
+
+# --------------------------------------------------------------------------- pairs
+
+def test_cross_traversal_relation():
+  rel = pairs.build_relation(cross_dataset(30), neg_gap=4)
+  n = 30
+  R = rel.rel
+  assert R.shape == (2 * n, 2 * n) and (R == R.T).all() and (np.diag(R) == 0).all()
+  # summer 10 (item 10) and winter 9, 10, 11 (items n+9..n+11) are positives, winter 12 is not
+  assert [R[10, n + t] for t in (9, 10, 11)] == [1, 1, 1]
+  assert R[10, n + 12] == 0            # 2 frames from the true entry 11: too close for a negative
+  assert R[10, n + 14] == 0            # |t - i| = 4 but 3 frames from the true entry 11
+  assert R[10, n + 15] == -1           # 4 frames from every true entry of its row
+  # same traversal: never positive, negative from neg_gap frames apart
+  assert R[10, 13] == 0 and R[10, 14] == -1 and R[n + 3, n + 7] == -1
+  assert not (R[:n, :n] == 1).any() and not (R[n:, n:] == 1).any()
+  # exact positives only
+  exact = pairs.build_relation(cross_dataset(30), neg_gap=4, positive_radius=0).rel
+  assert exact[10, n + 10] == 1 and exact[10, n + 11] == 0 and exact[10, n + 15] == -1
+
+
+def test_in_sequence_relation():
+  n = 20
+  gt = np.zeros((n, n), bool)
+  gt[15, 3] = True                      # frame 15 revisits frame 3
+  ds = Dataset(name="s", protocol=IN_SEQUENCE, frames=np.zeros((n, 8, 8), np.uint8), gt=gt)
+  R = pairs.build_relation(ds, neg_gap=3).rel
+  assert R[15, 3] == 1 and R[3, 15] == 1
+  assert R[15, 5] == 0 and R[15, 6] == -1     # 2 vs 3 frames from the true entry 3
+  assert R[15, 13] == 0 and R[15, 12] == -1   # |i - j| >= neg_gap too
+  assert R[3, 16] == 0                        # 1 frame from 3's true entry 15
+  assert R[0, 10] == -1 and R[0, 1] == 0
+
+
+def test_sample_pairs_balanced_deterministic():
+  rel = pairs.build_relation(cross_dataset(30), neg_gap=4)
+  a = pairs.sample_pairs(rel, 16, seed=0, step=5)
+  b = pairs.sample_pairs(rel, 16, seed=0, step=5)
+  c = pairs.sample_pairs(rel, 16, seed=0, step=6)
+  for k in a:
+    np.testing.assert_array_equal(a[k], b[k])
+  assert not np.array_equal(a["b"], c["b"])
+  assert a["label"].sum() == 8
+  r = rel.rel[a["a"], a["b"]]
+  assert (r[a["label"] == 1] == 1).all() and (r[a["label"] == 0] == -1).all()
+  # negatives come from the rows of the positives, and pair across traversals as the positives do
+  assert set(a["a"][8:]) <= set(a["a"][:8])
+  assert (rel.traversal[a["a"]] != rel.traversal[a["b"]]).all()
+
+
+def test_sample_pk_and_triplets():
+  rel = pairs.build_relation(cross_dataset(60), neg_gap=4)
+  pk = pairs.sample_pk(rel, groups=4, per_group=3, seed=1, step=0)
+  items, pos, neg = pk["items"], pk["pos"], pk["neg"]
+  assert items.shape == (12,) and pos.shape == neg.shape == (12, 12)
+  assert not (pos & neg).any() and not np.diag(pos).any()
+  for g in range(4):
+    anchor = items[3 * g]
+    for k in (1, 2):
+      assert pos[3 * g, 3 * g + k], "each group's images are positives of its anchor"
+  anchors = items[::3]
+  assert all(rel.rel[u, v] == -1 for u in anchors for v in anchors if u != v)
+  np.testing.assert_array_equal(items, pairs.sample_pk(rel, 4, 3, seed=1, step=0)["items"])
+  t = pairs.sample_triplets(rel, 10, seed=0, step=0)
+  assert (rel.rel[t["a"], t["p"]] == 1).all() and (rel.rel[t["a"], t["n"]] == -1).all()
+
+
+def test_hard_pk_batches_pair_look_alikes(tmp_path):
+  from lcd_jax.data.specs import load_dataset
+  ds = load_dataset(f"nordland:{tiny_nordland(tmp_path / 'n.npz', n=60)}")
+  # make summer 50 a near copy of summer 10: the cheap descriptor must find it
+  ds.frames[50] = np.clip(ds.frames[10].astype(int) + 3, 0, 255).astype(np.uint8)
+  rel = pairs.build_relation(ds, neg_gap=4, positive_radius=0)
+  nb = pairs.confusable_neighbours(rel, 5)
+  assert nb.shape == (120, 5)
+  assert (rel.rel[np.arange(120)[:, None], nb] == -1).all(), "look-alikes must be known negatives"
+  assert nb[10, 0] == 50 and nb[50, 0] == 10
+  anchors = pairs.sample_pk(rel, groups=8, per_group=2, seed=0, step=3, neighbours=nb, hard_fraction=0.5)["items"][::2]
+  assert all(rel.rel[u, v] == -1 for u in anchors for v in anchors if u != v)
+  # half of the anchors are a look-alike of the anchor drawn just before them; without hard_fraction, ~none
+  def look_alikes(a):
+    return sum(a[i + 1] in nb[a[i]] for i in range(len(a) - 1))
+  # (a look-alike that clashes with an anchor already drawn is skipped, so count over a few steps)
+  hard = sum(look_alikes(pairs.sample_pk(rel, 8, 2, 0, s, neighbours=nb, hard_fraction=0.5)["items"][::2])
+             for s in range(5))
+  plain = sum(look_alikes(pairs.sample_pk(rel, 8, 2, 0, s, neighbours=nb)["items"][::2]) for s in range(5))
+  assert hard >= 15 and plain <= 3, (hard, plain)
+
+
+def test_relation_errors():
+  ds = cross_dataset(6)
+  with pytest.raises(LcdError, match="neg_gap"):
+    pairs.build_relation(ds, neg_gap=10)
+  no_gt = Dataset(name="n", protocol=IN_SEQUENCE, frames=np.zeros((5, 8, 8), np.uint8))
+  with pytest.raises(LcdError, match="ground truth"):
+    pairs.build_relation(no_gt, neg_gap=2)
+
+
+# --------------------------------------------------------------------------- model
+
+def _model(head, **kw):
+  config = apply_overrides(load_config(SIAMESE), {**TINY, "model.head": head, **kw})
+  from lcd_jax.train import siamese
+  module = siamese.build_model(config)
+  return config, module, {"params": siamese.init_params(module, jax.random.key(0), config)}
+
+
+def test_concat_head_compare_matches_pairs():
+  config, module, variables = _model("concat")
+  images = np.random.default_rng(0).integers(0, 256, (7, 16, 32), np.uint8)
+  z = np.asarray(lcd_jax.encode_jit(module, variables, images))
+  assert z.shape == (7, 4 * 4)       # last stage width x lca_dim
+  np.testing.assert_allclose(np.linalg.norm(z, axis=1), 1.0, rtol=1e-5)
+
+  @jax.jit
+  @chex.assert_max_traces(n=1)
+  def compare(za, zb):
+    return lcd_jax.compare(module, variables, za, zb)
+  S = np.asarray(compare(z[:5], z))          # 5 rows: not a multiple of the head's block? (block=64 > 5)
+  S2 = np.asarray(compare(z[2:7], z))        # same shapes: no retrace
+  assert S.shape == (5, 7)
+  ia, ib = np.meshgrid(np.arange(5), np.arange(7), indexing="ij")
+  want = module.apply(variables, z[ia.ravel()], z[ib.ravel()], method="pair_logits")
+  np.testing.assert_allclose(S.ravel(), np.asarray(want), rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(S2[:3], S[2:5], rtol=1e-5, atol=1e-6)
+  # blocked evaluation with padding (N = 5 rows in blocks of 2) gives the same grid
+  from lcd_jax.models.siamese import ConcatHead
+  head = ConcatHead(module.feature_dim, (8, 4, 4), block=2)
+  blocked = head.apply({"params": variables["params"]["head"]}, z[:5], z, method="all_pairs")
+  np.testing.assert_allclose(np.asarray(blocked), S, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("distance", ["euclidean", "mahalanobis"])  # cosine: see test_losses
+def test_embedding_head(distance):
+  config, module, variables = _model("embedding", **{"model.distance": distance})
+  images = np.random.default_rng(1).integers(0, 256, (4, 16, 32), np.uint8)
+  feats = jax.jit(lambda v, x: lcd_jax.features(module, v, x))(variables, images)
+  z = np.asarray(feats["low"])
+  assert z.shape == (4, 8) and feats["high"].shape == (4, 4 * 8 * 4)
+  S = np.asarray(lcd_jax.compare_jit(module, variables, z, z))
+  d = np.asarray(module.apply(variables, z, z, method="distance_matrix"))
+  # atol: on the diagonal the sqrt of a float32 cancellation (|a|^2 + |b|^2 - 2ab ~ 1e-7) is ~5e-4.
+  np.testing.assert_allclose(S, 1.0 - d if distance == "cosine" else -d, rtol=1e-5, atol=1e-3)
+  assert (np.argmax(S, axis=1) == np.arange(4)).all(), "every descriptor is most similar to itself"
+  if distance == "mahalanobis":
+    assert variables["params"]["head"]["metric_L"].shape == (8, 8)
+
+
+def test_build_errors():
+  config = load_config(SIAMESE)
+  for field, value, match in (("head", "mlp", "model.head"), ("distance", "l3", "model.distance"),
+                              ("dropout", 1.5, "dropout"), ("input_norm", "x", "input_norm")):
+    bad = apply_overrides(config, {f"model.{field}": value})
+    with pytest.raises(LcdError, match=match):
+      build_siamese(bad.model)
+
+
+# --------------------------------------------------------------------------- warm start
+
+def fake_ae_workdir(path, **overrides):
+  """An autoencoder workdir (config.json + checkpoint) with known random weights, without training."""
+  from lcd_jax.train import loop
+  config = apply_overrides(load_config(AE), {"model.input_size": (16, 32), "model.stages": ((2,), (4,)),
+                                             "model.lca_dim": 4, **overrides})
+  abstract = loop.abstract_state(config)
+  rng = np.random.default_rng(3)
+  state = jax.tree.map(lambda s: jnp.asarray(rng.standard_normal(s.shape).astype(s.dtype)), abstract)
+  os.makedirs(path, exist_ok=True)
+  with open(os.path.join(path, "config.json"), "w") as f:
+    json.dump(placeholder_free(config), f)
+  mngr = checkpoint.manager(str(path))
+  checkpoint.save(mngr, 1, state)
+  mngr.close()
+  return str(path), state.params
+
+
+def test_warm_start_copies_encoder_only(tmp_path):
+  from lcd_jax.train import siamese
+  ae_dir, ae_params = fake_ae_workdir(tmp_path / "ae")
+  config, module, variables = _model("embedding", **{"init": "autoencoder", "init_from": ae_dir})
+  params = siamese.warm_start(variables["params"], config)
+  chex.assert_trees_all_close(params["encoder"], ae_params["encoder"])
+  chex.assert_trees_all_close(params["head"], variables["params"]["head"])
+  assert siamese.warm_start(variables["params"], apply_overrides(config, {"init": "scratch"})) is variables["params"]
+
+
+def test_warm_start_errors(tmp_path):
+  from lcd_jax.train import siamese
+  ae_dir, _ = fake_ae_workdir(tmp_path / "ae", **{"model.lca_dim": 6})
+  config, module, variables = _model("embedding", **{"init": "autoencoder", "init_from": ae_dir})
+  with pytest.raises(LcdError, match="encoder does not fit this model.*lca_enc"):
+    siamese.warm_start(variables["params"], config)
+  with pytest.raises(LcdError, match="no config.json"):
+    siamese.warm_start(variables["params"], apply_overrides(config, {"init_from": str(tmp_path / "nowhere")}))
+  with pytest.raises(LcdError, match="init_from"):
+    siamese.warm_start(variables["params"], apply_overrides(config, {"init_from": None}))
+
+
+def test_config_errors(tmp_path):
+  from lcd_jax.train import siamese
+  config = apply_overrides(load_config(SIAMESE), {"data": f"nordland:{tiny_nordland(tmp_path / 'n.npz')}"})
+  with pytest.raises(LcdError, match="model.head=embedding"):
+    siamese.prepare(apply_overrides(config, {"loss": "contrastive"}))
+  with pytest.raises(LcdError, match="per_group"):
+    siamese.prepare(apply_overrides(config, {"loss": "triplet", "model.head": "embedding", "batch_size": 7}))
+  with pytest.raises(LcdError, match="config.loss"):
+    siamese.prepare(apply_overrides(config, {"loss": "hinge"}))
+
+
+def test_cutout_and_mirror(tmp_path):
+  from lcd_jax.train import siamese
+  x = jnp.asarray(np.random.default_rng(0).random((3, 10, 20)), jnp.float32)
+  y = np.asarray(jax.jit(siamese.cutout, static_argnums=2)(jax.random.key(0), x, 0.3))
+  for i in range(3):
+    changed = y[i] != np.asarray(x[i])
+    rows, cols = np.flatnonzero(changed.any(1)), np.flatnonzero(changed.any(0))
+    assert len(rows) == 3 and len(cols) == 6, "one 3 x 6 box per image"
+    np.testing.assert_allclose(y[i][changed], float(x[i].mean()), rtol=1e-5)
+  # mirror: whole P x K groups flip together, deterministically per step
+  config = apply_overrides(load_config(SIAMESE), {
+      **TINY, "data": f"nordland:{tiny_nordland(tmp_path / 'n.npz')}", "loss": "triplet", "model.head": "embedding",
+      "pairs.neg_gap": 3, "pairs.positive_radius": 0, "batch_size": 8, "augment.mirror": True})
+  data = siamese.prepare(config)
+  b = siamese.get_batch(data, config, 7)
+  plain = siamese.get_batch(data, apply_overrides(config, {"augment.mirror": False}), 7)
+  flipped = [bool((b["x"][i] != plain["x"][i]).any()) for i in range(8)]
+  assert flipped[0::2] == flipped[1::2] and any(flipped)
+  for i in np.flatnonzero(flipped):
+    np.testing.assert_array_equal(b["x"][i], plain["x"][i][:, ::-1])
+  np.testing.assert_array_equal(b["x"], siamese.get_batch(data, config, 7)["x"])
+
+
+# --------------------------------------------------------------------------- training
+
+def test_train_from_autoencoder_and_load(tmp_path):
+  """A few steps of triplet training from an autoencoder's encoder, the val
+  metrics file, then the trained workdir through the public API."""
+  from lcd_jax.train.loop import train_and_evaluate
+  data = tiny_nordland(tmp_path / "nord.npz")
+  ae_dir, ae_params = fake_ae_workdir(tmp_path / "ae")
+  config = apply_overrides(load_config(SIAMESE), {
+      **TINY, "data": f"nordland:{data}", "loss": "triplet", "model.head": "embedding", "mining": "semi_hard",
+      "init": "autoencoder", "init_from": ae_dir, "pairs.neg_gap": 3, "eval.neg_gap": 3, "tune_fraction": 0.25,
+      "batch_size": 8, "num_steps": 4, "warmup_steps": 1, "log_every": 2, "checkpoint_every": 4})
+  work = str(tmp_path / "siamese")
+  result = train_and_evaluate(config, work, progress=False)
+  assert result.summary["step"] == 4 and np.isfinite(result.summary["final"]["loss"])
+  with open(os.path.join(work, "val_metrics.json")) as f:
+    val = json.load(f)
+  assert val["n_frames"] == 8 and val["protocol"]["n_queries"] == 8      # the last fifth of 40 frames
+  assert {"r_at_1", "r_at_100p", "ap"} <= set(val["protocol"])
+  assert {"accuracy", "precision", "recall", "f1", "roc_auc", "threshold"} <= set(val["pairs"])
+  assert os.path.exists(os.path.join(work, "tune_metrics.json"))
+  model = lcd_jax.load(work)
+  z = model.describe(np.load(data)["winter"][:5])
+  assert z.shape == (5, 8) and model.similarity(z, z).shape == (5, 5)
+  # four steps moved the encoder away from the autoencoder's weights, but started there
+  moved = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
+                       model.variables["params"]["encoder"], ae_params["encoder"])
+  assert 0 < max(jax.tree.leaves(moved)) < 0.1
