@@ -41,3 +41,13 @@ def tiny_ae_config(data: str, **overrides):
           "log_every": 2, "checkpoint_every": 2, "warmup_steps": 2}
   base.update(overrides)
   return apply_overrides(config, base)
+
+
+def tiny_nordland(path, n=40, seed=0):
+  """A Nordland-layout npz: summer / winter runs of n frame-aligned 16x32 places."""
+  rng = np.random.default_rng(seed)
+  summer = np.repeat(np.repeat(rng.random((n, 4, 8)), 4, axis=1), 4, axis=2)
+  winter = np.clip(0.6 * summer + 0.3 + 0.05 * rng.standard_normal(summer.shape), 0, 1)
+  np.savez(path, summer=(summer * 255).astype(np.uint8), winter=(winter * 255).astype(np.uint8),
+           frame=np.arange(n))
+  return str(path)

@@ -10,6 +10,7 @@ import nbformat
 import numpy as np
 import pytest
 from nbclient import NotebookClient
+from tests.conftest import tiny_nordland
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOTEBOOK = os.path.join(REPO, "notebooks", "loss_comparison.ipynb")
@@ -23,15 +24,6 @@ def venv_kernel(tmp_path) -> str:
       "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
       "display_name": "Python 3 (lcd_jax venv)", "language": "python"}))
   return str(tmp_path / "jupyter")
-
-
-def tiny_nordland(path, n=40, seed=0):
-  rng = np.random.default_rng(seed)
-  summer = np.repeat(np.repeat(rng.random((n, 4, 8)), 4, axis=1), 4, axis=2)
-  winter = np.clip(0.6 * summer + 0.3 + 0.05 * rng.standard_normal(summer.shape), 0, 1)
-  np.savez(path, summer=(summer * 255).astype(np.uint8), winter=(winter * 255).astype(np.uint8),
-           frame=np.arange(n))
-  return str(path)
 
 
 def test_loss_comparison_notebook_runs_tiny_sweep(tmp_path, monkeypatch):

@@ -16,22 +16,13 @@ from lcd_jax.data import pairs
 from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
 from lcd_jax.errors import LcdError
 from lcd_jax.models.siamese import build_siamese
+from tests.conftest import tiny_nordland
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SIAMESE = os.path.join(REPO, "configs", "siamese.py")
 AE = os.path.join(REPO, "configs", "deconvnet_ae.py")
 TINY = {"model.input_size": (16, 32), "model.stages": ((2,), (4,)), "model.lca_dim": 4,
         "model.hidden": (8, 4, 4), "model.embed_dim": 8}
-
-
-def tiny_nordland(path, n=40, seed=0):
-  """A Nordland-layout npz: summer / winter runs of n frame-aligned 16x32 places."""
-  rng = np.random.default_rng(seed)
-  summer = np.repeat(np.repeat(rng.random((n, 4, 8)), 4, axis=1), 4, axis=2)
-  winter = np.clip(0.6 * summer + 0.3 + 0.05 * rng.standard_normal(summer.shape), 0, 1)
-  np.savez(path, summer=(summer * 255).astype(np.uint8), winter=(winter * 255).astype(np.uint8),
-           frame=np.arange(n))
-  return str(path)
 
 
 def cross_dataset(n=30):

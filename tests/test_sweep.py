@@ -13,19 +13,10 @@ from PIL import Image
 
 from lcd_jax import sweep
 from lcd_jax.errors import LcdError
+from tests.conftest import tiny_nordland
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ABLATION = os.path.join(REPO, "configs", "ablation_siamese.py")
-
-
-def tiny_nordland(path, n=40, seed=0):
-  """A Nordland-layout npz: summer / winter runs of n frame-aligned 16x32 places."""
-  rng = np.random.default_rng(seed)
-  summer = np.repeat(np.repeat(rng.random((n, 4, 8)), 4, axis=1), 4, axis=2)
-  winter = np.clip(0.6 * summer + 0.3 + 0.05 * rng.standard_normal(summer.shape), 0, 1)
-  np.savez(path, summer=(summer * 255).astype(np.uint8), winter=(winter * 255).astype(np.uint8),
-           frame=np.arange(n))
-  return str(path)
 
 
 class FakeTrainer:
