@@ -17,7 +17,7 @@ Fields (all similarities are cosines of L2-normalised features, in [-1, 1]):
   data_h          high (seed 001: the pre-bottleneck maps) | low (ablation: the Data(L) descriptor)
   keyframe_feature low | high: the descriptor compared with beta
   center          mean: features centred on a mean feature (calibrate() or the first center_frames) | none
-  index           exact | faiss (Data(H) and single-stage Data(L) search, lcd_jax.index)
+  index           exact | faiss | hamming (Data(H) and single-stage Data(L) search, lcd_jax.index)
   mask, fill      none | motion | segmenter:WORKDIR; masked pixels filled with mean | inpaint
   motion.*        motion-mask knobs (ego-motion model, residual threshold, working scale, ...)
   geometric.*     ORB + RANSAC verification (enabled, required, n_features, ratio, ...)

@@ -34,6 +34,15 @@ def get_config() -> ml_collections.ConfigDict:
   c.model.distance = "euclidean"            # embedding head: cosine | euclidean | mahalanobis (learned)
   c.model.dropout = 0.0                     # on the head's inputs / hidden layers
   c.model.input_norm = "none"               # none | standardize (per image: removes global brightness / contrast)
+  #                                           | patch (local contrast, SeqSLAM-style) | patch_raw (both, 2 channels)
+  c.model.patch_window = 8                  # patch / patch_raw: neighbourhood side (pixels, sliding)
+  c.model.patch_eps = 0.02                  # patch / patch_raw: added to the local std (pixels in [0, 1])
+  c.model.pixel_weight = 0.0                # > 0 (embedding head): fuse e with a high-passed-pixel descriptor, weight w
+  c.model.pixel_window = 4                  # pixel_weight > 0: its local-mean window (pixels)
+  c.model.hog_weight = 0.0                  # > 0 (embedding head): fuse HOG in too, weight v (w + v < 1)
+  c.model.pixel_in_loss = False             # pixel_weight > 0: train on the fused distance too (else e alone)
+  c.model.tta_shifts = ()                   # embedding head, describe only: average e over these horizontal shifts
+  c.model.members = 1                       # embedding head: > 1 trains an ensemble of encoders + heads (e joined)
 
   c.loss = "bce"                            # bce | contrastive | triplet
   c.margin = 0.5                            # contrastive / triplet margin (distance units)
@@ -65,6 +74,8 @@ def get_config() -> ml_collections.ConfigDict:
   c.augment.shift = 4
   c.augment.cutout = 0.0                    # > 0: one box of this fraction of each side set to the image mean
   c.augment.mirror = False                  # flip both images of a pair (a whole P x K group) left-right
+  c.augment.gamma = 0.0                     # > 0: x ** exp(U(-gamma, gamma)) per image
+  c.augment.blur = 0.0                      # > 0: blend each image towards its 3x3 blur by U(0, blur)
 
   c.eval = ml_collections.ConfigDict()
   c.eval.neg_gap = 10                       # pair metrics: PROTOCOL.md's neg_gap

@@ -48,6 +48,25 @@ features_jit = jax.jit(features, static_argnums=0)
 compare_jit = jax.jit(compare, static_argnums=0)
 
 
+def data_parallel(fn, mesh: jax.sharding.Mesh | None = None):
+  """`fn(module, variables, images)` jitted with the batch split over the devices of `mesh`
+  (default: a 1-D mesh of all local devices), the variables replicated: every device encodes its
+  share (`jax.shard_map`). On a CPU, XLA runs these loops on one thread, so to use every core
+  expose one device per core before JAX starts
+  (XLA_FLAGS=--xla_force_host_platform_device_count=N; `lcd bench` does). The batch must divide
+  by the device count."""
+  from jax.sharding import PartitionSpec as P
+  if mesh is None:
+    mesh = jax.make_mesh((jax.local_device_count(),), ("data",), axis_types=(jax.sharding.AxisType.Auto,),
+                         devices=jax.local_devices())
+  axis = mesh.axis_names[0]
+
+  def run(module, variables, images):
+    return jax.shard_map(lambda v, x: fn(module, v, x), mesh=mesh, in_specs=(P(), P(axis)),
+                         out_specs=P(axis))(variables, images)
+  return jax.jit(run, static_argnums=0)
+
+
 def _batched(fn, images: np.ndarray, batch_size: int):
   """Runs fn over fixed-size batches (the last one padded) so it compiles once."""
   n = len(images)

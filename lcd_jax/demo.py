@@ -1,7 +1,9 @@
 """The main job on the built-in procedural world (`make demo`, `lcd demo`).
 
-Trains the seed-002 autoencoder on one world (seed 1), evaluates it per
-PROTOCOL.md on an unseen world (seed 0) beside the classic baselines, and
+Trains the best learned pipeline so far (`configs/world_siamese.py`: seed 002's
+encoder as a Siamese triplet embedding, from scratch, see the README's ablation)
+on one world (seed 1), evaluates it per PROTOCOL.md on an unseen world (seed 0)
+beside the online detector and the classic baselines, and
 writes into the workdir: `model/` (the training workdir), `eval.json` with
 `eval_pr.png` and `eval_similarity.png`, `world_frames.png` / `world_gt.png`.
 """
@@ -18,8 +20,10 @@ EVAL_WORLD = "synthetic:frames=2000,seed=0"
 BASELINES = ("raw", "patchnorm", "hog", "seqslam")
 
 
-def run_demo(workdir: str = "runs/demo", *, steps: int = 800, train_spec: str = TRAIN_WORLD,
-             eval_spec: str = EVAL_WORLD, baselines=BASELINES, detector: bool = True) -> dict:
+def run_demo(workdir: str = "runs/demo", *, steps: int = 400, train_spec: str = TRAIN_WORLD,
+             eval_spec: str = EVAL_WORLD, baselines=BASELINES, detector: bool = True,
+             overrides: dict | None = None) -> dict:
+  """overrides: extra config overrides of configs/world_siamese.py (e.g. a smaller model.input_size)."""
   from lcd_jax import api
   from lcd_jax.cli import world as world_cli
   from lcd_jax.data.specs import load_dataset
@@ -29,9 +33,8 @@ def run_demo(workdir: str = "runs/demo", *, steps: int = 800, train_spec: str = 
   os.makedirs(workdir, exist_ok=True)
   print(f"demo: 1/3 drawing the world into {workdir}/world_*.png")
   world_cli.draw(eval_spec, workdir)
-  print(f"demo: 2/3 training the DeconvNet autoencoder on {train_spec} ({steps} steps; rerun resumes)")
-  config = load_config(os.path.join(CONFIGS, "deconvnet_ae.py"),
-                       {"data": train_spec, "split": "all", "num_steps": steps})
+  print(f"demo: 2/3 training the Siamese triplet embedding on {train_spec} ({steps} steps; rerun resumes)")
+  config = load_config(os.path.join(CONFIGS, "world_siamese.py"), {"data": train_spec, "num_steps": steps, **(overrides or {})})
   model_dir = os.path.join(workdir, "model")
   train_and_evaluate(config, model_dir)
   model = api.load(model_dir)

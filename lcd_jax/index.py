@@ -1,6 +1,6 @@
-"""Exact top-k inner-product search over a growing set of descriptors.
+"""Top-k inner-product search over a growing set of descriptors: exact, or approximate ("hamming").
 
-    index = make_index("exact", dim)        # or "faiss" (optional extra `faiss`)
+    index = make_index("exact", dim)        # or "faiss" (optional extra `faiss`), or "hamming"
     index.add(z_NxD)                         # any number of times; ids are 0, 1, 2, ... in add order
     scores_Mxk, ids_Mxk = index.search(q_MxD, k, max_id=None)
 
@@ -27,6 +27,11 @@ Storage (`dtype=`), with the score error for unit-norm queries and rows:
            |error| <= s / 2 * ||q||_1 <= sqrt(D) / 254 (0.056 for D = 200); in
            practice the errors of the D terms mostly cancel: about
            s * ||q||_2 / sqrt(12) ~ 1e-3 (a quarter of the memory).
+
+`HammingIndex` ("hamming") is approximate: sign-bit codes (SimHash) scanned
+with bit-parallel popcounts give a shortlist that is re-ranked with exact
+float32 scores; it reads 16 bytes per row instead of 4 x dim (see its
+docstring for when its top k differs from the exact one).
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 from lcd_jax.errors import LcdError, require
 
 DTYPES = ("float32", "float16", "int8")
-BACKENDS = ("exact", "faiss")
+BACKENDS = ("exact", "faiss", "hamming")
 _MIN_CHUNK = 256          # smallest device chunk (the tail chunk grows by doubling up to `chunk`)
 _CHUNK_BYTES = 16 << 20   # default chunk: about 16 MB of stored rows
 _QUERY_BLOCK = 256        # queries scored together; scores need query_block x chunk x 4 bytes
@@ -123,9 +128,33 @@ def _local_topk(q_MxD, rows_CxD, scale_C, row0, n_valid, max_id_M, k: int):
   ids_C = row0 + jnp.arange(rows_CxD.shape[0], dtype=jnp.int32)
   ok = (ids_C[None, :] < n_valid) & (ids_C[None, :] <= max_id_M[:, None])
   s_MxC = jnp.where(ok, s_MxC, -jnp.inf)
+  # One top_k: measured as fast here as `_topk_by_groups` (k = 10, the matrix product dominates).
   kk = min(k, rows_CxD.shape[0])
   top_s, top_j = jax.lax.top_k(s_MxC, kk)
   return top_s, ids_C[top_j]
+
+
+_TOPK_GROUP = 32   # columns per group in the two-step top-k (the Hamming shortlist's group selection)
+
+
+def _topk_by_groups(s_MxC, ids_C, k: int):
+  """`lax.top_k(s, k)` (ids mapped through ids_C), in two cheaper steps when C is large: the k
+  groups of `_TOPK_GROUP` columns with the largest maxima hold the k largest values (every value
+  above a group's maximum lies in a group whose maximum is larger still), so only their k x group
+  columns go to the second top_k. The chosen groups are taken in column order, so ties come out
+  as from one (stable) top_k, lowest column first."""
+  m, c = s_MxC.shape
+  g = _TOPK_GROUP
+  if c % g or c // g < max(k, 4):
+    kk = min(k, c)
+    top_s, top_j = jax.lax.top_k(s_MxC, kk)
+    return top_s, ids_C[top_j]
+  s3 = s_MxC.reshape(m, c // g, g)
+  top_g = jnp.sort(jax.lax.top_k(s3.max(axis=2), k)[1], axis=1)      # (M, k) groups, ascending
+  cand = jnp.take_along_axis(s3, top_g[:, :, None], axis=1).reshape(m, k * g)
+  top_s, j = jax.lax.top_k(cand, k)
+  col = jnp.take_along_axis(top_g, j // g, axis=1) * g + j % g
+  return top_s, ids_C[col]
 
 
 def _merge(best_s, best_i, cand_s, cand_i, k: int):
@@ -172,11 +201,20 @@ def _update_rows(chunk, block, start):
   return jax.lax.dynamic_update_slice(chunk, block, (start,) + (0,) * (chunk.ndim - 1))
 
 
-def default_mesh():
-  """A 1-D mesh over all devices when there are several, else None (plain single-device search)."""
-  if jax.device_count() < 2:
-    return None
+def device_mesh():
+  """A 1-D mesh over all devices (pass it as `mesh=` to shard an index's rows over them)."""
   return jax.make_mesh((jax.device_count(),), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
+
+
+def default_mesh():
+  """What mesh="auto" means: all accelerators when there are several, else None (one device).
+  CPU devices are not sharded over by default: they are usually one machine's cores exposed as
+  devices (XLA_FLAGS=--xla_force_host_platform_device_count), sharing one memory, so a
+  memory-bound search gains nothing, and their collectives' rendezvous can stall when other work
+  holds the cores (seen in lcd bench: an all-gather timeout). Pass mesh=device_mesh() to force it."""
+  if jax.device_count() < 2 or jax.default_backend() == "cpu":
+    return None
+  return device_mesh()
 
 
 # ----------------------------------------------------------------------------- exact index
@@ -185,7 +223,7 @@ class ExactIndex:
   """Exact inner-product top-k in JAX (see the module docstring).
 
   dtype: float32 (default), float16 or int8 storage. chunk: rows per device
-  chunk (default ~16 MB). mesh: "auto" (all devices when several), None
+  chunk (default ~16 MB). mesh: "auto" (all accelerators when several, see `default_mesh`), None
   (single device) or a `jax.sharding.Mesh` whose first axis splits the rows."""
 
   backend = "exact"
@@ -204,6 +242,8 @@ class ExactIndex:
     self._rows = np.zeros((0, self.dim), dtype)   # host copy, capacity doubling
     self._scale = np.zeros(0, np.float32) if dtype == "int8" else None
     self._dev = []      # device chunks: [(rows, scale or None, capacity)]
+    self._replicated = (jax.devices()[0] if self.mesh is None
+                        else NamedSharding(self.mesh, P()))  # where queries and the running top-k live
     self._synced = 0    # rows of the host copy that the device chunks hold
 
   def _round_rows(self, rows: int) -> int:
@@ -313,14 +353,14 @@ class ExactIndex:
       if bucket != mq:
         qb = np.concatenate([qb, np.zeros((bucket - mq, self.dim), np.float32)])
         mb = np.concatenate([mb, np.full(bucket - mq, -1, np.int64)])
-      qd, md = jnp.asarray(qb), jnp.asarray(mb.astype(np.int32))
-      best_s = jnp.full((bucket, k), -jnp.inf, jnp.float32)
-      best_i = jnp.full((bucket, k), -1, jnp.int32)
-      n = jnp.int32(self._n)
+      # One transfer of the query block and the empty top-k (no per-array uploads or fills).
+      qd, md, best_s, best_i, n = jax.device_put(
+          (qb, mb.astype(np.int32), np.full((bucket, k), -np.inf, np.float32), np.full((bucket, k), -1, np.int32),
+           np.int32(self._n)), self._replicated)
       for j, (rows_d, scale_d, _) in enumerate(self._dev):
         if j * self.chunk > int(mb.max()):
           break  # every id in the rest is past every query's max_id
-        row0 = jnp.int32(j * self.chunk)
+        row0 = np.int32(j * self.chunk)
         if scale_d is None:
           best_s, best_i = fn(qd, rows_d, row0, n, md, best_s, best_i)
         else:
@@ -445,19 +485,299 @@ class FaissIndex:
     return idx
 
 
+# ----------------------------------------------------------------------------- approximate: sign codes + re-ranking
+
+_HAMMING_GROUP = 32          # rows per group in the shortlist's two-level selection
+_HAMMING_CHUNK = 1 << 20     # rows per device chunk of codes (32 MB at 256 bits; 1M rows in one call)
+
+
+def sign_projection(dim: int, bits: int, seed: int = 0) -> np.ndarray:
+  """(dim, bits) float32: blocks of random orthonormal columns (SimHash hyperplanes)."""
+  rng = np.random.default_rng(seed)
+  blocks, left = [], bits
+  while left > 0:
+    g = rng.standard_normal((dim, dim))
+    qm, r = np.linalg.qr(g)
+    qm = qm * np.sign(np.diag(r))[None, :]   # Haar-distributed
+    blocks.append(qm[:, :min(dim, left)])
+    left -= dim
+  return np.ascontiguousarray(np.concatenate(blocks, axis=1), np.float32)
+
+
+def sign_codes(z_NxD: np.ndarray, proj_DxB: np.ndarray) -> np.ndarray:
+  """(N, bits / 32) uint32: bit j set where z . proj[:, j] > 0."""
+  packed = np.packbits(z_NxD @ proj_DxB > 0, axis=1, bitorder="little")
+  return np.ascontiguousarray(packed).view("<u4")
+
+
+def _popcount_sum(words):
+  """Sum of the set bits of a list of same-shape uint32 arrays, as int32 (< 2**15 bits in all).
+
+  Bit-parallel ("SWAR"): 2-bit and 4-bit counts per word, words added in pairs as 4-bit counts
+  (<= 8), then as byte counts (<= 16 per pair, up to 15 pairs per byte), and one horizontal sum at
+  the end; measured 1.15x (whole search) to 1.7x (coarse scan alone) faster than summing
+  `lax.population_count` per word (AVX2 has no vector popcount: LLVM sums the bytes of every word
+  separately)."""
+  u = lambda c: jnp.uint32(c)
+
+  def two_bit(v):
+    v = v - ((v >> 1) & u(0x55555555))
+    return (v & u(0x33333333)) + ((v >> 2) & u(0x33333333))
+
+  total = None
+  for a in range(0, len(words), 30):           # <= 15 pairs: byte counts stay <= 240
+    acc = None
+    for i in range(a, min(a + 30, len(words)), 2):
+      n = two_bit(words[i]) if i + 1 == len(words) else two_bit(words[i]) + two_bit(words[i + 1])
+      n = (n & u(0x0F0F0F0F)) + ((n >> 4) & u(0x0F0F0F0F))
+      acc = n if acc is None else acc + n
+    acc = (acc & u(0x00FF00FF)) + ((acc >> 8) & u(0x00FF00FF))
+    part = ((acc & u(0xFFFF)) + (acc >> 16)).astype(jnp.int32)
+    total = part if total is None else total + part
+  return total
+
+
+def _hamming(qc_QxW, codes_WxR):
+  """(Q, R) int32 Hamming distances; codes word-major, so every word is a vector over rows."""
+  return _popcount_sum([codes_WxR[w][None, :] ^ qc_QxW[:, w][:, None] for w in range(codes_WxR.shape[0])])
+
+
+def _hamming_groups(qc_QxW, codes_WxC, groups_QxS, group: int):
+  """(Q, S, group) distances of query q to the rows of its own groups groups[q] of the chunk
+  (each group gathered as one contiguous block of `group` rows)."""
+  w_n, c = codes_WxC.shape
+  sub = codes_WxC.reshape(w_n, c // group, group)[:, groups_QxS]       # (W, Q, S, group)
+  return _popcount_sum([sub[w] ^ qc_QxW[:, w][:, None, None] for w in range(w_n)])
+
+
+def _hamming_chunk(qc, codes_WxC, row0, n_valid, max_id, best_s, best_i, *, short: int, group: int,
+                   coarse_words: int, probe: int):
+  """Merges this chunk's `short` rows nearest in Hamming distance (as -distance; rows past n_valid
+  or max_id get -(bits + 1)) into the running shortlist, in two steps: the `probe` groups of `group`
+  consecutive rows with the nearest minimum distance over the first `coarse_words` words, then the
+  full distance of those groups' rows. With coarse_words = all words and probe >= short this is
+  exactly the `short` nearest rows (up to ties): a row among them lies in a group whose minimum is
+  at least as near. No (Q, C) array is kept in memory."""
+  nq, c = qc.shape[0], codes_WxC.shape[1]
+  far = jnp.int32(32 * codes_WxC.shape[0] + 1)
+
+  def masked(d, local):
+    g = row0 + local
+    return jnp.where((g < n_valid) & (g <= max_id[:, None]), d, far)
+
+  local = jnp.arange(c, dtype=jnp.int32)
+  if c % group == 0 and c // group >= probe:
+    coarse = _hamming(qc[:, :coarse_words], codes_WxC[:coarse_words])
+    gmin = masked(coarse, local[None, :]).reshape(nq, c // group, group).min(axis=2)
+    _, g = _topk_by_groups(-gmin.astype(jnp.float32), jnp.arange(c // group, dtype=jnp.int32), probe)
+    rows = (g[:, :, None] * group + jnp.arange(group, dtype=jnp.int32)).reshape(nq, probe * group)
+    d = masked(_hamming_groups(qc, codes_WxC, g, group).reshape(nq, probe * group), rows)
+    cand_s, j = jax.lax.top_k(-d.astype(jnp.float32), min(short, probe * group))
+    cand_i = row0 + jnp.take_along_axis(rows, j, axis=1)
+  else:
+    d = masked(_hamming(qc, codes_WxC), local[None, :])
+    cand_s, j = jax.lax.top_k(-d.astype(jnp.float32), min(short, c))
+    cand_i = row0 + local[j]
+  return _merge(best_s, best_i, cand_s, cand_i, short)
+
+
+@functools.lru_cache(maxsize=None)
+def _hamming_fn(short: int, group: int, coarse_words: int, probe: int):
+  return jax.jit(functools.partial(_hamming_chunk, short=short, group=group, coarse_words=coarse_words,
+                                   probe=probe))
+
+
+@functools.partial(jax.jit, donate_argnums=0)
+def _update_cols(chunk, block, start):
+  return jax.lax.dynamic_update_slice(chunk, block, (0, start))
+
+
+class HammingIndex:
+  """Approximate top-k: a Hamming shortlist over sign codes, re-ranked exactly.
+
+  Every row is stored as float32 (host) and as `bits` sign bits of random
+  orthonormal projections (SimHash: the expected fraction of differing bits is
+  angle / pi). A search scans the first `coarse_bits` bits of every row, takes
+  (default min(128, bits)) the `probe` groups of 32 rows holding the nearest ones, keeps the `shortlist`
+  rows of those nearest over all `bits`, and scores them with the float32
+  inner product: the scores are exact, and the ids are the exact top k
+  whenever the true neighbours reach the shortlist. That is almost always so
+  for a revisit of a stored row (cosine ~0.8: the coarse distance of the
+  source row is ~6 standard deviations below that of unrelated rows), and
+  often not for a query unrelated to every row (its nearest row is barely
+  nearer than the rest): `lcd bench` reports the recall for both. The scan
+  reads coarse_bits / 8 bytes per row (16 at the default) instead of 4 x dim.
+  Same interface as `ExactIndex` (add, search with max_id, state)."""
+
+  backend = "hamming"
+
+  def __init__(self, dim: int, *, bits: int = 256, coarse_bits: int | None = None, shortlist: int = 128,
+               probe: int = 64, seed: int = 0, chunk: int | None = None):
+    self.dim = _check_dim(dim)
+    require(isinstance(bits, (int, np.integer)) and bits >= 32 and bits % 32 == 0,
+            f"hamming index bits={bits!r}: pass a positive multiple of 32")
+    coarse_bits = min(128, int(bits)) if coarse_bits is None else coarse_bits
+    require(isinstance(coarse_bits, (int, np.integer)) and 32 <= coarse_bits <= bits and coarse_bits % 32 == 0,
+            f"hamming index coarse_bits={coarse_bits!r}: pass a multiple of 32 up to bits={bits}")
+    for name, v in (("shortlist", shortlist), ("probe", probe)):
+      require(isinstance(v, (int, np.integer)) and v >= 1, f"hamming index {name}={v!r}: pass a positive integer")
+    self.bits, self.coarse_bits, self.shortlist, self.probe, self.seed = (
+        int(bits), int(coarse_bits), int(shortlist), int(probe), int(seed))
+    self._proj = sign_projection(self.dim, self.bits, self.seed)
+    chunk = _HAMMING_CHUNK if chunk is None else int(chunk)
+    require(chunk >= 1, f"index chunk={chunk}: pass a positive number of rows")
+    self.chunk = max(_MIN_CHUNK, _next_pow2(chunk))
+    self._n = 0
+    self._rows = np.zeros((0, self.dim), np.float32)     # host copies, capacity doubling
+    self._codes = np.zeros((0, self.bits // 32), np.uint32)
+    self._dev = []       # device chunks of codes, word-major: [(codes (W, capacity), capacity)]
+    self._synced = 0
+
+  def __len__(self) -> int:
+    return self._n
+
+  def __repr__(self) -> str:
+    return (f"HammingIndex(dim={self.dim}, n={self._n}, bits={self.bits}, coarse_bits={self.coarse_bits}, "
+            f"shortlist={self.shortlist}, probe={self.probe})")
+
+  @property
+  def nbytes(self) -> int:
+    """Bytes of stored vectors (float32) and codes on the host."""
+    return self._n * (4 * self.dim + self.bits // 8)
+
+  def add(self, z_NxD) -> None:
+    """Appends rows (ids len(self), len(self) + 1, ...)."""
+    z = _as_rows(z_NxD, self.dim, "index.add")
+    if not len(z):
+      return
+    n1 = self._n + len(z)
+    if n1 > len(self._rows):
+      cap = max(n1, 2 * len(self._rows), _MIN_CHUNK)
+      for name in ("_rows", "_codes"):
+        old = getattr(self, name)
+        new = np.zeros((cap, old.shape[1]), old.dtype)
+        new[:self._n] = old[:self._n]
+        setattr(self, name, new)
+    self._rows[self._n:n1] = z
+    self._codes[self._n:n1] = sign_codes(z, self._proj)
+    self._n = n1
+
+  def _capacity(self, rows_in_chunk: int) -> int:
+    return min(self.chunk, max(_MIN_CHUNK, _next_pow2(rows_in_chunk)))
+
+  def _host_block(self, start: int, cols: int) -> np.ndarray:
+    out = np.zeros((self.bits // 32, cols), np.uint32)
+    got = self._codes[start:min(start + cols, self._n)]
+    out[:, :len(got)] = got.T
+    return out
+
+  def _sync(self) -> None:
+    """Brings the device code chunks up to the host copy (only the columns that changed move)."""
+    if self._synced == self._n:
+      return
+    c = self.chunk
+    for j in range(self._synced // c, -(-self._n // c)):
+      base = j * c
+      in_chunk = min(self._n, base + c) - base
+      cap = self._capacity(in_chunk)
+      if j < len(self._dev) and self._dev[j][1] == cap:
+        lo = max(self._synced - base, 0)
+        size = min(cap, max(8, _next_pow2(in_chunk - lo)))
+        start = min(lo, cap - size)
+        self._dev[j] = (_update_cols(self._dev[j][0], self._host_block(base + start, size), start), cap)
+      else:
+        entry = (jax.device_put(self._host_block(base, cap)), cap)
+        if j < len(self._dev):
+          self._dev[j] = entry
+        else:
+          self._dev.append(entry)
+    self._synced = self._n
+
+  def _shortlist(self, qc: np.ndarray, max_ids: np.ndarray, short: int) -> np.ndarray:
+    """(M, short) ids nearest in Hamming distance (eligible ones; -1 where fewer qualify)."""
+    group = _HAMMING_GROUP
+    fn = _hamming_fn(short, group, self.coarse_bits // 32, self.probe)
+    out = []
+    for q0 in range(0, len(qc), _QUERY_BLOCK):
+      qb, mb = qc[q0:q0 + _QUERY_BLOCK], max_ids[q0:q0 + _QUERY_BLOCK]
+      mq = len(qb)
+      bucket = min(_QUERY_BLOCK, _next_pow2(mq))
+      if bucket != mq:
+        qb = np.concatenate([qb, np.zeros((bucket - mq, qb.shape[1]), np.uint32)])
+        mb = np.concatenate([mb, np.full(bucket - mq, -1, np.int64)])
+      qd, md, best_s, best_i, n = jax.device_put(
+          (qb, mb.astype(np.int32), np.full((bucket, short), -np.inf, np.float32),
+           np.full((bucket, short), -1, np.int32), np.int32(self._n)), jax.devices()[0])
+      for j, (codes_d, _) in enumerate(self._dev):
+        if j * self.chunk > int(mb.max()):
+          break
+        best_s, best_i = fn(qd, codes_d, np.int32(j * self.chunk), n, md, best_s, best_i)
+      s, i = jax.device_get((best_s, best_i))
+      i = i[:mq].astype(np.int64)
+      i[s[:mq] < -self.bits] = -1      # masked rows (and never-filled slots)
+      out.append(i)
+    return np.concatenate(out)
+
+  def search(self, q_MxD, k: int, max_id=None):
+    """(scores (M, k) float32 descending, ids (M, k) int64), re-ranked from a Hamming shortlist of
+    max(shortlist, k) rows; id -1 / score -inf where fewer than k qualify (or reach the shortlist)."""
+    k = _check_k(k)
+    q = _as_rows(q_MxD, self.dim, "index.search")
+    m = len(q)
+    if m == 0 or self._n == 0:
+      return _empty_result(m, k)
+    max_ids = _max_ids(max_id, m, self._n)
+    self._sync()
+    cand = self._shortlist(sign_codes(q, self._proj), max_ids, max(self.shortlist, k))
+    ok = cand >= 0
+    rows = self._rows[np.where(ok, cand, 0)]                        # (M, S, D)
+    s = np.matmul(rows, q[:, :, None])[..., 0]
+    s[~ok] = -np.inf
+    order = np.argsort(-s, axis=1, kind="stable")[:, :k]
+    scores = np.take_along_axis(s, order, axis=1).astype(np.float32)
+    ids = np.take_along_axis(cand, order, axis=1)
+    ids[~np.isfinite(scores)] = -1
+    return scores, ids
+
+  def state(self) -> dict:
+    """The index as numpy arrays (codes are recomputed from the vectors on load)."""
+    return {"kind": np.array("hamming"), "dim": np.array(self.dim), "dtype": np.array("float32"),
+            "bits": np.array(self.bits), "coarse_bits": np.array(self.coarse_bits),
+            "shortlist": np.array(self.shortlist), "probe": np.array(self.probe), "seed": np.array(self.seed),
+            "chunk": np.array(self.chunk), "vectors": self._rows[:self._n].copy()}
+
+  @classmethod
+  def from_state(cls, d: dict) -> "HammingIndex":
+    try:
+      dim, bits, short, seed = int(d["dim"]), int(d["bits"]), int(d["shortlist"]), int(d["seed"])
+      coarse, probe = int(d["coarse_bits"]), int(d["probe"])
+      chunk, vectors = int(d["chunk"]), np.asarray(d["vectors"], np.float32)
+    except (KeyError, TypeError, ValueError) as e:
+      raise LcdError(f"index state: missing or bad field ({e}); pass a dict from HammingIndex.state()") from None
+    require(vectors.ndim == 2 and vectors.shape[1] == dim,
+            f"index state: vectors {vectors.shape} do not match dim={dim}")
+    idx = cls(dim, bits=bits, coarse_bits=coarse, shortlist=short, probe=probe, seed=seed, chunk=chunk)
+    idx.add(vectors)
+    return idx
+
+
 def make_index(backend: str, dim: int, **kwargs):
-  """`ExactIndex` ("exact") or `FaissIndex` ("faiss") of dimension `dim`."""
+  """`ExactIndex` ("exact"), `FaissIndex` ("faiss") or `HammingIndex` ("hamming", approximate)."""
   if backend == "exact":
     return ExactIndex(dim, **kwargs)
   if backend == "faiss":
     return FaissIndex(dim, **kwargs)
+  if backend == "hamming":
+    return HammingIndex(dim, **kwargs)
   raise LcdError(f"index backend {backend!r}: use one of {', '.join(BACKENDS)}")
 
 
 def index_from_state(d: dict):
-  """Rebuilds an index of either backend from its `state()`."""
+  """Rebuilds an index of any backend from its `state()`."""
   kind = str(d.get("kind", "exact"))
   if kind == "faiss":
     return FaissIndex.from_state(d)
+  if kind == "hamming":
+    return HammingIndex.from_state(d)
   require(kind == "exact", f"index state: kind {kind!r} is not one of {', '.join(BACKENDS)}")
   return ExactIndex.from_state(d)

@@ -40,6 +40,17 @@ def atomic_save_npz(path: str, **arrays: np.ndarray) -> None:
   atomic_write_bytes(path, buf.getvalue())
 
 
+def open_npz(path: str, *, missing: str = "file not found; pass the path of an existing .npz file",
+             unreadable: str = "not a readable .npz file", fix: str = "re-create or re-download it"):
+  """np.load of an .npz (no pickles); a missing or unreadable file raises LcdError naming it and the fix."""
+  from lcd_jax.errors import LcdError, require
+  require(os.path.isfile(path), f"{path}: {missing}")
+  try:
+    return np.load(path, allow_pickle=False)
+  except Exception as e:
+    raise LcdError(f"{path}: {unreadable} ({type(e).__name__}); {fix}") from None
+
+
 def save_figure(fig, path: str, dpi: int = 110) -> None:
   """Saves a matplotlib figure as PNG atomically and closes it."""
   import matplotlib.pyplot as plt

@@ -305,8 +305,12 @@ def _plot(results, reference, keys):
   import numpy as np
   grouped = group_over_seeds(results, keys)
   gkeys = [k for k in keys if k != "seed"]
-  # x axis: the first key (e.g. loss); bars: the other keys (e.g. init)
-  xkey, rest = (gkeys[0], gkeys[1:]) if gkeys else (None, [])
+  # x axis: the first key (e.g. loss); bars: the keys that vary within an x value (e.g. init),
+  # not those that follow from it (the head and margin of a loss)
+  xkey = gkeys[0] if gkeys else None
+  rest = [k for k in gkeys[1:]
+          if any(len({g["group"][k] for g in grouped if g["group"][xkey] == x}) > 1
+                 for x in {g["group"][xkey] for g in grouped})]
   xs = list(dict.fromkeys(g["group"].get(xkey, "") for g in grouped))
   series = list(dict.fromkeys(tuple(g["group"][k] for k in rest) for g in grouped))
   shown = ("r_at_1", "ap", "pair_f1", "pair_roc_auc")
@@ -335,8 +339,10 @@ def _plot(results, reference, keys):
       ax.set_xlabel(xkey)
   handles, labels = axes[0].get_legend_handles_labels()
   if handles:
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), bbox_to_anchor=(0.5, -0.08))
-  fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4))
+  else:
+    fig.tight_layout()
   return fig
 
 

@@ -7,8 +7,6 @@ import sys
 import time
 
 import nbformat
-import numpy as np
-import pytest
 from nbclient import NotebookClient
 from tests.conftest import tiny_nordland
 

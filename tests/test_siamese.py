@@ -179,10 +179,167 @@ def test_embedding_head(distance):
     assert variables["params"]["head"]["metric_L"].shape == (8, 8)
 
 
+def test_patch_normalize_by_hand():
+  from lcd_jax.models.siamese import patch_normalize
+  x = np.zeros((1, 3, 3, 1), np.float32)
+  x[0, 1, 1, 0] = 1.0
+  y = np.asarray(patch_normalize(jnp.asarray(x), window=3, eps=1e-6, spread=1.0))[0, :, :, 0]
+  # centre: the whole image, mean 1/9, std sqrt(8)/9 -> (8/9) / (sqrt(8)/9) = sqrt(8)
+  np.testing.assert_allclose(y[1, 1], np.sqrt(8.0) + 0.5, rtol=1e-4)
+  # corner (clipped to the 2 x 2 pixels that exist: 0, 0, 0, 1): mean 1/4, std sqrt(3)/4 -> -1/sqrt(3)
+  np.testing.assert_allclose(y[0, 0], -1 / np.sqrt(3.0) + 0.5, rtol=1e-4)
+  # even window 2: pixel (y, x) sees rows y..y+1, columns x..x+1
+  y2 = np.asarray(patch_normalize(jnp.asarray(x), window=2, eps=1e-6, spread=1.0))[0, :, :, 0]
+  np.testing.assert_allclose([y2[0, 0], y2[1, 1], y2[2, 2]], [-1 / np.sqrt(3.0) + 0.5, np.sqrt(3.0) + 0.5, 0.5],
+                             rtol=1e-4, atol=1e-3)   # (2, 2): alone and flat -> 0 (+ 0.5)
+  # invariant to a global gain and offset (the season's lighting), up to eps
+  img = jnp.asarray(np.random.default_rng(0).random((2, 8, 12, 1)), jnp.float32)
+  a = np.asarray(patch_normalize(img, window=4, eps=1e-4))
+  b = np.asarray(patch_normalize(0.5 * img + 0.3, window=4, eps=1e-4))
+  np.testing.assert_allclose(a, b, atol=2e-3)
+
+
+@pytest.mark.parametrize("norm", ["patch", "patch_raw"])
+def test_input_norm_patch_inside_the_model(norm):
+  """encode / features (what `lcd eval` uses) apply the same normalisation as training:
+  the model on raw images equals its encoder run on patch-normalised ones."""
+  from lcd_jax.models.siamese import patch_normalize
+  from lcd_jax.train.autoencoder import to_model_input
+  config, module, variables = _model("embedding", **{"model.input_norm": norm, "model.patch_window": 4})
+  assert variables["params"]["encoder"]["conv1"]["kernel"].shape[2] == (1 if norm == "patch" else 2)
+  images = np.random.default_rng(2).integers(0, 256, (3, 16, 32), np.uint8)
+  z = np.asarray(lcd_jax.encode_jit(module, variables, images))
+  x = to_model_input(images)
+  pn = patch_normalize(x, 4, float(config.model.patch_eps))
+  enc_in = pn if norm == "patch" else jnp.concatenate([pn, x], axis=-1)
+  code, _ = module.apply(variables, enc_in, method=lambda m, v: m.encoder(v))
+  from lcd_jax.models.deconvnet import l2_normalize
+  want = module.apply(variables, l2_normalize(code.reshape(3, -1)), method=lambda m, f: m.head_module.embed(f))
+  np.testing.assert_allclose(z, np.asarray(want), rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(lcd_jax.features(module, variables, images)["low"]), z, rtol=1e-5, atol=1e-5)
+
+
+def test_pixel_descriptor_and_fusion():
+  from lcd_jax.models.siamese import pixel_descriptor
+  x = jnp.asarray([[[1.0], [0.0]], [[0.0], [0.0]]])[None]        # (1, 2, 2, 1)
+  # window 2: (0, 0) sees all four pixels (1 - 1/4), the others only zeros -> [3/4, 0, 0, 0],
+  # zero mean [3, -1, -1, -1] / 16, unit norm [3, -1, -1, -1] / sqrt(12)
+  np.testing.assert_allclose(np.asarray(pixel_descriptor(x, 2))[0], np.array([3, -1, -1, -1]) / np.sqrt(12.0),
+                             rtol=1e-5)
+  # a smooth shading (a ramp) is removed where the window fits: high-pass
+  ramp = jnp.broadcast_to(jnp.linspace(0, 1, 8)[None, None, :, None], (1, 6, 8, 1))
+  img = jnp.asarray(np.random.default_rng(0).random((1, 6, 8, 1)), jnp.float32)
+  a, b = np.asarray(pixel_descriptor(img, 3)), np.asarray(pixel_descriptor(img + 0.3 * ramp, 3))
+  assert float((a @ b.T)[0, 0]) > 0.95
+  # fused descriptor: unit norm, squared distance = (1 - w) x embedding's + w x pixel descriptor's
+  w = 0.6
+  config, module, variables = _model("embedding", **{"model.pixel_weight": w, "model.pixel_window": 4})
+  images = np.random.default_rng(3).integers(0, 256, (4, 16, 32), np.uint8)
+  z = np.asarray(lcd_jax.encode_jit(module, variables, images))
+  assert z.shape == (4, 8 + 16 * 32)
+  np.testing.assert_allclose(np.linalg.norm(z, axis=1), 1.0, rtol=1e-5)
+  plain = apply_overrides(config, {"model.pixel_weight": 0.0})
+  from lcd_jax.train import siamese
+  e = np.asarray(lcd_jax.encode_jit(siamese.build_model(plain), variables, images))
+  from lcd_jax.train.autoencoder import to_model_input
+  p = np.asarray(pixel_descriptor(to_model_input(images), 4))
+  sq = lambda v: ((v[:, None] - v[None]) ** 2).sum(-1)  # noqa: E731
+  np.testing.assert_allclose(sq(z), (1 - w) * sq(e) + w * sq(p), atol=1e-5)
+  S = np.asarray(lcd_jax.compare_jit(module, variables, z, z))
+  np.testing.assert_allclose(S, -np.sqrt(np.maximum(sq(z), 0)), atol=1e-3)
+  with pytest.raises(LcdError, match="pixel_weight"):
+    build_siamese(apply_overrides(config, {"model.distance": "mahalanobis"}).model)
+
+
+def test_tta_shifts_and_training_descriptor():
+  from lcd_jax.models.siamese import hshift
+  from lcd_jax.train.autoencoder import to_model_input
+  row = jnp.asarray([1.0, 2.0, 3.0]).reshape(1, 1, 3, 1)
+  np.testing.assert_array_equal(np.asarray(hshift(row, 1)).ravel(), [2, 3, 3])
+  np.testing.assert_array_equal(np.asarray(hshift(row, -1)).ravel(), [1, 1, 2])
+  images = np.random.default_rng(4).integers(0, 256, (3, 16, 32), np.uint8)
+  config, module, variables = _model("embedding", **{"model.tta_shifts": (-1, 0, 1)})
+  plain = build_siamese(apply_overrides(config, {"model.tta_shifts": ()}).model)
+  z = np.asarray(lcd_jax.encode_jit(module, variables, images))
+  x = to_model_input(images)
+  e = sum(np.asarray(plain.apply(variables, hshift(x, dx))) for dx in (-1, 0, 1))
+  np.testing.assert_allclose(z, e / np.linalg.norm(e, axis=1, keepdims=True), rtol=1e-5, atol=1e-6)
+  # training sees e alone (no shifts; the pixel descriptor only with pixel_in_loss)
+  fused = build_siamese(apply_overrides(config, {"model.pixel_weight": 0.5}).model)
+  train_z = fused.apply(variables, x, train=True, rngs={"dropout": jax.random.key(0)})
+  np.testing.assert_allclose(np.asarray(train_z), np.asarray(plain.apply(variables, x)), rtol=1e-5, atol=1e-6)
+  in_loss = build_siamese(apply_overrides(config, {"model.pixel_weight": 0.5, "model.pixel_in_loss": True}).model)
+  assert in_loss.apply(variables, x, train=True, rngs={"dropout": jax.random.key(0)}).shape == (3, 8 + 16 * 32)
+
+
+def test_ensemble_members():
+  """members=2: two encoders and heads of their own init; e = [e_1, e_2] / sqrt(2), so squared
+  distances are the members' mean; the triplet loss is the mean of the members' own losses."""
+  from lcd_jax import losses
+  from lcd_jax.train import siamese
+  config, module, variables = _model("embedding", **{"model.members": 2, "loss": "triplet", "mining": "batch_all",
+                                                     "augment.enabled": False})
+  p = variables["params"]
+  assert set(p) == {"encoder", "encoder1", "head", "head1"}
+  assert not np.allclose(p["encoder"]["conv1"]["kernel"], p["encoder1"]["conv1"]["kernel"])
+  images = np.random.default_rng(5).integers(0, 256, (8, 16, 32), np.uint8)
+  z = np.asarray(lcd_jax.encode_jit(module, variables, images))
+  single = build_siamese(apply_overrides(config, {"model.members": 1}).model)
+  e1 = np.asarray(single.apply({"params": {"encoder": p["encoder"], "head": p["head"]}},
+                               jnp.asarray(images, jnp.float32)[..., None] / 255.0))
+  e2 = np.asarray(single.apply({"params": {"encoder": p["encoder1"], "head": p["head1"]}},
+                               jnp.asarray(images, jnp.float32)[..., None] / 255.0))
+  np.testing.assert_allclose(z, np.concatenate([e1, e2], 1) / np.sqrt(2.0), rtol=1e-5, atol=1e-6)
+  pos = np.zeros((8, 8), bool)
+  for i in range(0, 8, 2):
+    pos[i, i + 1] = pos[i + 1, i] = True
+  neg = ~pos & ~np.eye(8, dtype=bool)
+  loss, _ = siamese.loss_fn(module, config)(p, {"x": images, "pos": pos, "neg": neg}, jax.random.key(0))
+  want = [losses.MINING["batch_all"](losses.pairwise_euclidean(jnp.asarray(e), jnp.asarray(e)), pos, neg,
+                                     float(config.margin))[0] for e in (e1, e2)]
+  np.testing.assert_allclose(float(loss), float(np.mean(want)), rtol=1e-4)
+
+
+def test_hog_descriptor_matches_the_baseline():
+  from lcd_jax.eval.baselines import hog
+  from lcd_jax.models.siamese import hog_descriptor
+  images = np.random.default_rng(6).integers(0, 256, (3, 32, 64), np.uint8)
+  want = hog(images)
+  want /= np.linalg.norm(want, axis=1, keepdims=True)
+  got = np.asarray(hog_descriptor(jnp.asarray(images, jnp.float32)[..., None] / 255.0))
+  assert got.shape == (3, 3 * 7 * 4 * 9)
+  np.testing.assert_allclose(got, want, atol=2e-4)
+  # by hand: a vertical step edge (columns 0..3 dark, 4..7 bright) in one 8 x 8 cell, one block of 1 cell:
+  # the column gradient (x[c + 1] - x[c - 1]) is 255 at columns 3 and 4, rows 0..7 -> angle 0, bin 0 only
+  step = jnp.zeros((1, 8, 8, 1)).at[:, :, 4:].set(1.0)
+  h = np.asarray(hog_descriptor(step, cell=8, block=1))[0]
+  np.testing.assert_allclose(h, np.eye(9)[0], atol=1e-6)
+
+
+def test_gamma_and_blur_jitter():
+  from lcd_jax.train import siamese
+  x = jnp.asarray(0.1 + 0.8 * np.random.default_rng(0).random((4, 6, 8)), jnp.float32)
+  g = np.asarray(siamese.gamma_jitter(jax.random.key(0), x, 0.5))
+  # each image is x ** g_i with one g_i in [exp(-0.5), exp(0.5)]
+  for i in range(4):
+    gi = np.log(g[i, 0, 0]) / np.log(float(x[i, 0, 0]))
+    assert np.exp(-0.5) - 1e-4 <= gi <= np.exp(0.5) + 1e-4
+    np.testing.assert_allclose(g[i], np.asarray(x[i]) ** gi, rtol=1e-4)
+  flat = jnp.full((2, 5, 5), 0.3, jnp.float32)
+  np.testing.assert_allclose(np.asarray(siamese.blur_jitter(jax.random.key(1), flat, 1.0)), 0.3, rtol=1e-6)
+  delta = jnp.zeros((1, 5, 5), jnp.float32).at[0, 2, 2].set(1.0)
+  out = np.asarray(siamese.blur_jitter(jax.random.key(2), delta, 1.0))[0]
+  a = 1.0 - out[2, 2]          # centre: 1 + a * (1/4 - 1) -> the blend weight is (1 - centre) / 0.75
+  a /= 0.75
+  assert 0.0 <= a <= 1.0
+  np.testing.assert_allclose([out[2, 1], out[1, 1], out[0, 0]], [a * 0.125, a * 0.0625, 0.0], atol=1e-6)
+
+
 def test_build_errors():
   config = load_config(SIAMESE)
   for field, value, match in (("head", "mlp", "model.head"), ("distance", "l3", "model.distance"),
-                              ("dropout", 1.5, "dropout"), ("input_norm", "x", "input_norm")):
+                              ("dropout", 1.5, "dropout"), ("input_norm", "x", "input_norm"),
+                              ("patch_window", 0, "patch_window"), ("pixel_weight", 1.0, "pixel_weight")):
     bad = apply_overrides(config, {f"model.{field}": value})
     with pytest.raises(LcdError, match=match):
       build_siamese(bad.model)

@@ -7,8 +7,11 @@ detector), write a function and append it to `SECTIONS`.
 Timing: wall clock (`time.perf_counter`), compilation excluded (one warm-up
 call first), the median over repeats; a figure and its reference (PyTorch, or
 the plain XLA implementation) are measured in alternating rounds in the same
-process, so that load from other processes hits both alike. The machine, its
-load average before and after, versions and batch sizes are recorded.
+process, so that slow drift in the machine's load hits both. Heavy contention
+does not hit them alike (PyTorch's thread pool stalls when another process takes
+a core; XLA:CPU runs these loops on one thread), so ratios are only meaningful
+on an idle machine: the load average before and after is recorded with the
+machine, versions and batch sizes.
 """
 
 from __future__ import annotations
@@ -47,13 +50,28 @@ class Context:
   def model(self):
     """(module, variables) of the default autoencoder (seed 002 layers), random weights, seed 0."""
     if self._model is None:
-      import jax
-      import jax.numpy as jnp
       from lcd_jax.models.deconvnet import DeconvNetAE
       module = DeconvNetAE(input_size=IMAGE_SIZE)
-      variables = module.init(jax.random.key(0), jnp.zeros((1,) + IMAGE_SIZE + (1,), jnp.float32))
-      self._model = (module, jax.device_get(variables))
+      self._model = (module, random_variables(module, IMAGE_SIZE))
     return self._model
+
+
+def random_variables(module, image_size, seed: int = 0) -> dict:
+  """Variables of `module`: LeCun-normal kernels, small biases, drawn with numpy (a jitted
+  `module.init` spends ~20 s compiling its threefry draws on a 2-core CPU)."""
+  import jax
+  import jax.numpy as jnp
+  shapes = jax.eval_shape(module.init, jax.random.key(0), jnp.zeros((1,) + tuple(image_size) + (1,), jnp.float32))
+  rng = np.random.default_rng(seed)
+
+  def draw(path, a):
+    name = str(path[-1])
+    if "bias" in name:
+      return (0.01 * rng.standard_normal(a.shape)).astype(np.float32)
+    fan_in = int(np.prod(a.shape[:-1])) if "lca" not in str(path) else int(a.shape[1])
+    return (rng.standard_normal(a.shape) / np.sqrt(max(fan_in, 1))).astype(np.float32)
+
+  return jax.tree_util.tree_map_with_path(draw, shapes)
 
 
 def _images(n: int, seed: int = 0) -> np.ndarray:
@@ -104,6 +122,12 @@ def encode(ctx: Context) -> dict:
   fast(variables, one).block_until_ready()
   fns = {"lcd_jax": lambda: fast(variables, images).block_until_ready(),
          "plain_xla": lambda: plain(variables, images).block_until_ready()}
+  n_dev = jax.local_device_count()
+  if n_dev > 1 and ENCODE_BATCH % n_dev == 0:
+    # The batch split over the devices (on a CPU: one per core, see lcd_jax.api.data_parallel).
+    parallel = lcd_jax.api.data_parallel(lcd_jax.encode)
+    np.testing.assert_allclose(np.asarray(parallel(module, variables, images)), z, atol=1e-5)
+    fns["lcd_jax"], fns["one_device"] = lambda: parallel(module, variables, images).block_until_ready(), fns["lcd_jax"]
   lat = {"lcd_jax": lambda: fast(variables, one).block_until_ready()}
   torch = _torch_or_none(ctx, "encode")
   out = {"batch_size": ENCODE_BATCH, "image_size": list(IMAGE_SIZE)}
@@ -125,6 +149,9 @@ def encode(ctx: Context) -> dict:
   n_lat = ctx.repeats(60, 15)
   tl = _alternate(lat, n_lat)
   out["images_per_s"] = ENCODE_BATCH / t["lcd_jax"]
+  out["devices"] = n_dev if "one_device" in t else 1
+  if "one_device" in t:
+    out["one_device_images_per_s"] = ENCODE_BATCH / t["one_device"]
   out["plain_xla_images_per_s"] = ENCODE_BATCH / t["plain_xla"]
   out["latency_ms"] = 1e3 * tl["lcd_jax"]
   if "reference" in t:
@@ -189,45 +216,65 @@ def _unit_rows(n: int, d: int, seed: int) -> np.ndarray:
   return out
 
 
+REVISIT_COSINE = 0.8   # a revisit query's cosine to the stored row it comes from (on average)
+
+
+def _revisit_queries(db: np.ndarray, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+  """Loop-closure-like queries: stored rows plus isotropic noise, renormalised, so that the cosine
+  to the source row is about REVISIT_COSINE. Returns (queries, source ids)."""
+  rng = np.random.default_rng(seed)
+  src = rng.integers(0, len(db), n)
+  sigma = np.sqrt(1.0 / REVISIT_COSINE ** 2 - 1.0)
+  q = db[src] + (sigma / np.sqrt(db.shape[1])) * rng.standard_normal((n, db.shape[1])).astype(np.float32)
+  return (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32), src
+
+
 def search(ctx: Context) -> dict:
-  """Top-10 inner-product search over random unit 200-D descriptors: batched queries/s and
-  ms for one query, per database size and backend."""
+  """Top-10 inner-product search over random unit 200-D descriptors: batched queries/s and ms for
+  one query, per database size, backend and query set. Query sets: "random" (unit vectors unrelated
+  to the rows: the hardest case for the approximate backend, whose nearest row is barely nearer
+  than the rest) and "revisit" (stored rows plus noise, cosine ~0.8 to their source, as loop-closure
+  queries are). top1_agreement / recall_at_k: against the float32 exact backend on the same queries."""
   from lcd_jax import index as index_mod
   sizes = SEARCH_SIZES[:2] if ctx.quick else SEARCH_SIZES
-  backends = [("exact", {})]
+  backends = [("exact", lambda: index_mod.ExactIndex(SEARCH_DIM))]
   if not ctx.quick:
-    backends += [("exact-float16", {"dtype": "float16"}), ("exact-int8", {"dtype": "int8"})]
+    backends += [("exact-float16", lambda: index_mod.ExactIndex(SEARCH_DIM, dtype="float16")),
+                 ("exact-int8", lambda: index_mod.ExactIndex(SEARCH_DIM, dtype="int8"))]
+  backends.append(("hamming", lambda: index_mod.HammingIndex(SEARCH_DIM)))
   try:
     index_mod._import_faiss()
-    backends.append(("faiss", None))
+    backends.append(("faiss", lambda: index_mod.FaissIndex(SEARCH_DIM)))
   except Exception as e:  # LcdError when faiss-cpu is missing
     ctx.log(f"  search: FAISS skipped ({e})")
   n_batch = 64 if ctx.quick else 256
   rows = []
   for n in sizes:
     db = _unit_rows(n, SEARCH_DIM, seed=2)
-    queries = _unit_rows(n_batch, SEARCH_DIM, seed=3)
-    reference_ids = None
-    for name, kw in backends:
-      idx = index_mod.FaissIndex(SEARCH_DIM) if kw is None else index_mod.ExactIndex(SEARCH_DIM, **kw)
+    query_sets = {"random": _unit_rows(n_batch, SEARCH_DIM, seed=3), "revisit": _revisit_queries(db, n_batch, 4)[0]}
+    reference_ids = {}
+    for name, make in backends:
+      idx = make()
       idx.add(db)
-      _, ids = idx.search(queries, SEARCH_K)                  # warm-up (compiles, uploads)
-      idx.search(queries[:1], SEARCH_K)
-      if reference_ids is None:
-        reference_ids = ids
-      t_batch = _median_time(lambda: idx.search(queries, SEARCH_K), ctx.repeats(5, 2))
-      singles = []
-      for i in range(ctx.repeats(30, 8)):
-        q = queries[i % n_batch][None]
-        t0 = time.perf_counter()
-        idx.search(q, SEARCH_K)
-        singles.append(time.perf_counter() - t0)
-      row = {"db_size": n, "backend": name, "queries_per_s": n_batch / t_batch,
-             "ms_per_query": 1e3 * float(np.median(singles)), "batch": n_batch, "k": SEARCH_K,
-             "dim": SEARCH_DIM, "top1_agreement": float(np.mean(ids[:, 0] == reference_ids[:, 0]))}
-      rows.append(row)
-      ctx.log(f"  search {name:14s} n={n:>9,}: {row['queries_per_s']:10.1f} queries/s batched, "
-              f"{row['ms_per_query']:8.2f} ms per single query")
+      for qname, queries in query_sets.items():
+        _, ids = idx.search(queries, SEARCH_K)                  # warm-up (compiles, uploads)
+        idx.search(queries[:1], SEARCH_K)
+        ref = reference_ids.setdefault(qname, ids)
+        t_batch = _median_time(lambda: idx.search(queries, SEARCH_K), ctx.repeats(5, 2))
+        singles = []
+        for i in range(ctx.repeats(30, 8)):
+          q = queries[i % n_batch][None]
+          t0 = time.perf_counter()
+          idx.search(q, SEARCH_K)
+          singles.append(time.perf_counter() - t0)
+        recall = np.mean([len(np.intersect1d(a, b)) / SEARCH_K for a, b in zip(ids, ref)])
+        row = {"db_size": n, "backend": name, "queries": qname, "queries_per_s": n_batch / t_batch,
+               "ms_per_query": 1e3 * float(np.median(singles)), "batch": n_batch, "k": SEARCH_K,
+               "dim": SEARCH_DIM, "top1_agreement": float(np.mean(ids[:, 0] == ref[:, 0])),
+               "recall_at_k": float(recall)}
+        rows.append(row)
+        ctx.log(f"  search {name:14s} {qname:8s} n={n:>9,}: {row['queries_per_s']:10.1f} queries/s batched, "
+                f"{row['ms_per_query']:8.2f} ms per single query, top-1 agreement {row['top1_agreement']:.3f}")
       del idx
     del db
   return {"search": rows}
@@ -259,7 +306,25 @@ def storage(ctx: Context) -> dict:
                                      "high_feature_int8_index": d_high + 4, "high_feature_float16_index": 2 * d_high}}
 
 
-SECTIONS = (encode, train_step, search, render, storage)
+def detector(ctx: Context) -> dict:
+  """Online detector, per frame at batch 1 (mask + encode + Data(H) search + Data(L) verify +
+  insert) with 10k frames already in the map: p50 / p95 ms, two-tier and single-stage."""
+  from lcd_jax.detector.detector import LoopDetector
+  from lcd_jax.detector.latency import measure_latency
+  module, variables = ctx.model()
+  n_map, n_queries = (2_000, 40) if ctx.quick else (10_000, 200)
+  out = {}
+  for mode in ("two_tier", "single"):
+    det = LoopDetector({"mode": mode, "center": "none"}, (module, variables, IMAGE_SIZE))
+    r = measure_latency(det, n_map=n_map, n_queries=n_queries)
+    out[mode] = r
+    ctx.log(f"  detector {mode:8s} n_map={n_map:,}: p50 {r['p50_ms']:.2f} ms, p95 {r['p95_ms']:.2f} ms")
+  return {"detector": {"p50_ms": out["two_tier"]["p50_ms"], "p95_ms": out["two_tier"]["p95_ms"],
+                       "single_p50_ms": out["single"]["p50_ms"], "single_p95_ms": out["single"]["p95_ms"],
+                       "n_map": n_map, "n_keyframes": out["two_tier"]["n_keyframes"], "image_size": list(IMAGE_SIZE)}}
+
+
+SECTIONS = (encode, train_step, search, render, storage, detector)
 
 
 # ----------------------------------------------------------------------------- run, record, print

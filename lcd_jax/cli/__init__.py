@@ -38,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.error(f"unrecognized arguments: {' '.join(unknown)}")
   args.overrides = unknown
   try:
+    from lcd_jax.distributed import maybe_initialize_distributed
+    maybe_initialize_distributed()  # multi-host JAX when LCD_DISTRIBUTED=1; before any computation
     return int(module.run(args) or 0)
   except LcdError as e:
     print(f"lcd {args.command}: error: {e}", file=sys.stderr)

@@ -3,8 +3,10 @@
 Measures, in one run: encode throughput (batch 256, 96x336) and batch-1 latency,
 the autoencoder train step (batch 32, Adam, MSE), each against a PyTorch CPU
 copy of the same network with the same weights (optional extra `bench`);
-search over 10k / 100k / 1M stored 200-D descriptors (ExactIndex and FAISS
-flat); world rendering frames/s; bytes per stored frame. Prints a table;
+search over 10k / 100k / 1M stored 200-D descriptors (ExactIndex float32 /
+float16 / int8, the approximate HammingIndex, FAISS flat; random and
+revisit-like queries); world rendering frames/s; bytes per stored frame; the
+online detector's per-frame latency with 10k frames in the map. Prints a table;
 --json writes every figure with the machine, load, versions and batch sizes.
 """
 
@@ -21,10 +23,20 @@ def add_arguments(p):
                  help="fewer repeats, search at 10k and 100k only (about a minute or two)")
   p.add_argument("--sections", default=None,
                  help="comma-separated subset of the sections, in run order "
-                      "(default: all of encode, train_step, search, render, storage)")
+                      "(default: all of encode, train_step, search, render, storage, detector)")
+
+
+def use_every_core() -> None:
+  """One XLA CPU device per core (before the backend starts), so that data-parallel figures use the
+  whole CPU as PyTorch's thread pool does; an explicit XLA_FLAGS device count is left alone."""
+  import os
+  flags = os.environ.get("XLA_FLAGS", "")
+  if "xla_force_host_platform_device_count" not in flags and (os.cpu_count() or 1) > 1:
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count()}".strip()
 
 
 def run(args) -> int:
+  use_every_core()
   from lcd_jax.bench import bench
   sections = bench.SECTIONS
   if args.sections:

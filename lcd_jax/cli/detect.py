@@ -192,7 +192,6 @@ def _resume(det, dataset, cross: bool, progress: bool):
 def _run_sweep(args, model, dataset, config, progress) -> int:
   from lcd_jax.config_utils import load_module
   from lcd_jax.detector.sweep import markdown_tables, run_sweep
-  from lcd_jax.io_utils import atomic_write_json, atomic_write_text
   module = load_module(args.sweep)
   require(hasattr(module, "get_sweep"), f"{args.sweep}: a sweep config must define get_sweep()")
   if args.config is None:
@@ -202,19 +201,13 @@ def _run_sweep(args, model, dataset, config, progress) -> int:
   calib = calibration_frames(model, args.calibrate) if config.center == "mean" else None
   result = run_sweep(model, dataset, config, points, exclude=args.exclude, calibration=calib, progress=progress)
   text = markdown_tables(result, title=f"{args.dataset or args.images} ({os.path.basename(args.workdir.rstrip('/'))})")
-  print(text)
-  if args.out:
-    atomic_write_text(args.out, text)
-  if args.json_path:
-    atomic_write_json(args.json_path, result)
-  return 0
+  return _emit(args, text, result)
 
 
 def _run_ablation(args, model, dataset, config, progress) -> int:
   from lcd_jax.detector import masking
   from lcd_jax.detector.evaluate import calibration_frames
   from lcd_jax.detector.sweep import ablation_table, masking_ablation
-  from lcd_jax.io_utils import atomic_write_json, atomic_write_text
   maskers = {}
   for spec in [s.strip() for s in args.ablate_masks.split(",") if s.strip()]:
     if spec == "labels":
@@ -229,6 +222,12 @@ def _run_ablation(args, model, dataset, config, progress) -> int:
   result = masking_ablation(model, dataset, config, maskers, exclude=args.exclude, calibration=calib,
                             progress=progress)
   text = ablation_table(result, title=f"{args.dataset} ({os.path.basename(args.workdir.rstrip('/'))})")
+  return _emit(args, text, result)
+
+
+def _emit(args, text: str, result: dict) -> int:
+  """Prints a table; writes it to --out and the result to --json (atomically)."""
+  from lcd_jax.io_utils import atomic_write_json, atomic_write_text
   print(text)
   if args.out:
     atomic_write_text(args.out, text)

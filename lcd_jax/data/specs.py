@@ -22,6 +22,7 @@ import numpy as np
 from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
 from lcd_jax.data import images as image_io
 from lcd_jax.errors import LcdError, require
+from lcd_jax.io_utils import open_npz
 
 SCHEMES = ("npz", "folder", "nordland", "synthetic", "fabmap", "kitti", "vprbench")
 COMMON_OPTIONS = ("size", "split", "val_fraction", "exclude", "limit")
@@ -88,14 +89,6 @@ def _apply_common_options(ds: Dataset, spec: Spec) -> Dataset:
   return dataclasses.replace(ds, name=spec.text)
 
 
-def _open_npz(path: str):
-  require(os.path.exists(path), f"{path}: file not found; pass the path of an existing .npz file")
-  try:
-    return np.load(path, allow_pickle=False)
-  except Exception as e:
-    raise LcdError(f"{path}: not a readable .npz file ({type(e).__name__}); re-create or re-download it") from None
-
-
 def _as_frames(arr: np.ndarray, where: str) -> np.ndarray:
   if arr.ndim == 4 and arr.shape[-1] in (1, 3):
     arr = arr.mean(-1) if arr.shape[-1] == 3 else arr[..., 0]
@@ -110,7 +103,7 @@ def _as_frames(arr: np.ndarray, where: str) -> np.ndarray:
 
 def _load_npz(spec: Spec) -> Dataset:
   """npz:PATH[,key=ARRAY][,gt=ARRAY_OR_FILE][,gt_key=NAME]: an image array (default key 'images' or the only array)."""
-  with _open_npz(spec.path) as z:
+  with open_npz(spec.path) as z:
     keys = list(z.keys())
     key = spec.get("key") or ("images" if "images" in keys else (keys[0] if len(keys) == 1 else None))
     require(key is not None and key in keys,
@@ -134,7 +127,7 @@ def _load_nordland(spec: Spec) -> Dataset:
   Cross-traversal: database = summer, queries = winter, gt[t, i] = |t - i| <= 1.
   Options: db=summer|winter, query=winter|summer (which traversal is which).
   """
-  with _open_npz(spec.path) as z:
+  with open_npz(spec.path) as z:
     db_key, q_key = spec.get("db", "summer"), spec.get("query", "winter")
     for k in (db_key, q_key):
       require(k in z.files, f"{spec.path}: no array {k!r} (arrays here: {', '.join(z.files)}); "

@@ -26,7 +26,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.keyframe_feature = "low"   # descriptor compared with beta: low | high
   c.center = "mean"            # mean: centre features on a mean feature (calibrate() or warm-up) | none
   c.center_frames = 50         # warm-up frames that give the mean when calibrate() was not called
-  c.index = "exact"            # Data(H) / Data(L) search backend: exact | faiss
+  c.index = "exact"            # Data(H) / Data(L) search backend: exact | faiss | hamming (approximate)
 
   # Dynamic-object masking before encoding (seed 001's preprocessing).
   c.mask = "none"              # none | motion | segmenter:WORKDIR

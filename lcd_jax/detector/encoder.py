@@ -56,7 +56,7 @@ class FeatureEncoder:
   def one(self, image_HxW: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(low_D, high_F) of one grey frame (any size: resized to the model's input)."""
     x = image_io.resize(np.asarray(image_HxW, np.uint8), self.input_size)[None]
-    out = self._fn(self.variables, x)
+    out = jax.device_get(self._fn(self.variables, x))   # one transfer of both
     return np.asarray(out["low"][0], np.float32), np.asarray(out["high"][0], np.float32)
 
   def many(self, images_NxHxW: np.ndarray, batch_size: int = 128) -> tuple[np.ndarray, np.ndarray]:

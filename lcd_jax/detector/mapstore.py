@@ -64,11 +64,8 @@ def read_header(path: str) -> dict:
 
 
 def _open(path: str):
-  require(os.path.isfile(path), f"{path}: no such map file; pass a file written by --save-map / LoopDetector.save")
-  try:
-    return np.load(path, allow_pickle=False)
-  except Exception as e:
-    raise LcdError(f"{path}: not a readable map file ({type(e).__name__}); save the map again") from None
+  return io_utils.open_npz(path, missing="no such map file; pass a file written by --save-map / LoopDetector.save",
+                           unreadable="not a readable map file", fix="save the map again")
 
 
 def _header(z, path: str) -> dict:

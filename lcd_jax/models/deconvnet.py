@@ -14,10 +14,12 @@ Arrays are NHWC; the table's C x H x W is (H, W, C) here.
 
 `impl` picks how the 3x3 convs and the switch pooling run: "plain" (`nn.Conv`,
 `nn.ConvTranspose`, `switch_pool`), "fast" (`fast_conv`: channel-major,
-batch-minor shifted-slice convs in batch tiles, ~10x faster on CPU for these
-widths) or "auto" (fast while every conv is narrow, see
-`fast_conv.fast_is_better`). Both create the same parameter tree and compute the
-same function up to float summation order (tests/test_fast_encoder.py).
+batch-minor shifted-slice convs in batch tiles, ~8x faster encoding and ~4x
+faster training on CPU at 96x336) or "auto" (fast for narrow convs on images of
+at least 96x96 pixels, see `fast_conv.fast_is_better`: the fast path takes ~5 s
+longer to compile, which small test-size images do not win back). Both create
+the same parameter tree and compute the same function up to float summation
+order (tests/test_fast_encoder.py).
 """
 
 from __future__ import annotations
@@ -44,10 +46,11 @@ def activation_fn(name: str):
   return ACTIVATIONS[name]
 
 
-def use_fast(impl: str, stages) -> bool:
+def use_fast(impl: str, stages, image_hw) -> bool:
+  """Whether `impl` runs the fast path for these stages and input size (H, W)."""
   if impl not in IMPLS:
     raise ValueError(f"impl {impl!r}: use one of {', '.join(IMPLS)}")
-  return impl == "fast" or (impl == "auto" and fast_conv.fast_is_better(stages))
+  return impl == "fast" or (impl == "auto" and fast_conv.fast_is_better(stages, image_hw))
 
 
 class ConvParams(nn.Module):
@@ -92,7 +95,7 @@ class Encoder(nn.Module):
   @nn.compact
   def __call__(self, x_BxHxWx1: jax.Array):
     act = activation_fn(self.activation)
-    if use_fast(self.impl, self.stages):
+    if use_fast(self.impl, self.stages, x_BxHxWx1.shape[1:3]):
       convs = [ConvParams(co, ci, name=f"conv{n + 1}")()
                for n, (ci, co) in enumerate(fast_conv.conv_widths(self.stages, x_BxHxWx1.shape[-1]))]
       inter, tiles = fast_conv.tiled(
@@ -146,7 +149,9 @@ class Decoder(nn.Module):
     in_widths = [self.out_channels] + [wd for stage in self.stages for wd in stage][:-1]
     # in_widths[k] is the input width of encoder conv k (0-based): the target of its mirror.
     conv_index = sum(len(s) for s in self.stages)
-    if use_fast(self.impl, self.stages):
+    factor = 2 ** len(self.stages)
+    # Encoder switch_tiles (5-D) come only from the fast encoder: take them the fast way too.
+    if switches[0].ndim == 5 or use_fast(self.impl, self.stages, (h * factor, w * factor)):
       deconvs, cur = [], c
       for k in reversed(range(conv_index)):
         deconvs.append(ConvParams(in_widths[k], cur, name=f"deconv{len(deconvs) + 1}")())

@@ -368,10 +368,15 @@ def conv_widths(stages: Sequence[Sequence[int]], in_channels: int = 1) -> list[t
   return widths
 
 
-def fast_is_better(stages: Sequence[Sequence[int]], max_macs_per_pixel: int = 9 * 512) -> bool:
-  """The shifted-slice convs win while every conv has few multiply-adds per pixel (9 x in x out);
-  wide layers go to XLA's own convolution."""
-  return all(9 * ci * co <= max_macs_per_pixel for ci, co in conv_widths(stages))
+AUTO_MIN_PIXELS = 96 * 96
+
+
+def fast_is_better(stages: Sequence[Sequence[int]], image_hw=(96, 336), max_macs_per_pixel: int = 9 * 512) -> bool:
+  """Whether `impl="auto"` takes this path: every conv has few multiply-adds per pixel (9 x in x out;
+  measured still 2x faster to encode at 16 -> 32 channels) and the image has >= 96 x 96 pixels
+  (the fast path compiles ~5 s longer, which does not pay on small test-size images)."""
+  narrow = all(9 * ci * co <= max_macs_per_pixel for ci, co in conv_widths(stages))
+  return narrow and int(image_hw[0]) * int(image_hw[1]) >= AUTO_MIN_PIXELS
 
 
 __all__ = ["conv3x3", "conv3x3_pool", "max_pool_with_switches", "unpool", "tiled", "encoder_tile", "decoder_tile",

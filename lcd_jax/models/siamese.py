@@ -3,7 +3,12 @@ autoencoder's `Encoder`, so that its trained weights can initialise them), and o
 
 Branch feature f = L2-normalised flattened LCA code of the encoder (C * K values;
 `branch_feature="high"`: the pre-LCA maps instead). `input_norm="standardize"`
-first gives each image zero mean and unit spread (kept around 0.5).
+first gives each image zero mean and unit spread (kept around 0.5);
+`input_norm="patch"` normalises every pixel by the mean and spread of its
+`patch_window` x `patch_window` neighbourhood (SeqSLAM-style local contrast
+normalisation, robust to a season's lighting); "patch_raw" feeds both the
+patch-normalised and the plain image (2 input channels). Being part of the
+module, the normalisation runs identically in training and in `describe` / `features`.
 Heads (`model.head`):
 - "concat" (seed 000): [f_a, f_b] -> 3 hidden dense layers -> 1 logit
   ("same place"; sigmoid + BCE). `compare(za, zb)` runs the head on every
@@ -14,9 +19,19 @@ Heads (`model.head`):
   the parameters). Similarity = -distance (cosine: the cosine itself). For BCE
   training a learned scale and bias turn the similarity into a logit.
 
+- fusion (embedding head, `pixel_weight` w > 0): the descriptor is
+  [sqrt(1 - w) e, sqrt(w) p], p = `pixel_descriptor` (high-passed pixels, no
+  parameters), so its squared distance is the w-weighted mix of the two. The
+  loss trains e alone unless `pixel_in_loss`. `hog_weight` v > 0 fuses HOG in
+  too: [sqrt(1 - w - v) e, sqrt(w) p, sqrt(v) HOG]. `tta_shifts`: outside training, e
+  is averaged over those horizontal shifts of the image (edges replicated).
+- ensemble (embedding head, `members` M > 1): M (encoder, head) pairs, params
+  "encoder", "head", "encoder1", "head1", ...; e = [e_1, ..., e_M] / sqrt(M); the
+  triplet loss trains every member on its own distances (train/siamese.py).
+
 Params: {"encoder": <same tree as DeconvNetAE's encoder>, "head": {...}}.
-`describe` returns f (concat head) or e (embedding head); `features` returns
-{"low": describe, "high": L2-normalised pre-LCA maps}.
+`describe` returns f (concat head) or e (embedding head; fused / shift-averaged
+as above); `features` returns {"low": describe, "high": L2-normalised pre-LCA maps}.
 """
 
 from __future__ import annotations
@@ -33,7 +48,7 @@ from lcd_jax.models.deconvnet import Encoder, l2_normalize
 
 HEADS = ("concat", "embedding")
 DISTANCES = ("cosine", "euclidean", "mahalanobis")
-INPUT_NORMS = ("none", "standardize")
+INPUT_NORMS = ("none", "standardize", "patch", "patch_raw")
 BRANCH_FEATURES = ("code", "high")
 
 
@@ -44,6 +59,81 @@ def standardize(x_BxHxWx1: jax.Array, spread: float = 0.25) -> jax.Array:
   mean = jnp.mean(x_BxHxWx1, axis=(1, 2, 3), keepdims=True)
   std = jnp.std(x_BxHxWx1, axis=(1, 2, 3), keepdims=True)
   return (x_BxHxWx1 - mean) / (std + 1e-2) * spread + 0.5
+
+
+def patch_normalize(x_BxHxWx1: jax.Array, window: int = 8, eps: float = 0.02,
+                    spread: float = 0.25) -> jax.Array:
+  """Local contrast normalisation (SeqSLAM's patch normalisation, with a sliding window):
+  each pixel minus the mean of its `window` x `window` neighbourhood, divided by
+  that neighbourhood's std + `eps`, then scaled by `spread` around 0.5. The
+  neighbourhood is rows y - (window - 1) // 2 .. y + window // 2 (columns alike),
+  clipped at the borders (mean and std over the pixels that exist). `eps` (in
+  [0, 1] pixel units) keeps flat regions (tunnels, snow, sky) from turning noise into contrast."""
+  require(window >= 1, f"patch window {window}: must be at least 1 pixel")
+  x = x_BxHxWx1.astype(jnp.float32)
+  mean = local_mean(x, window)
+  var = jnp.maximum(local_mean(x * x, window) - mean * mean, 0.0)
+  return (x - mean) / (jnp.sqrt(var) + eps) * spread + 0.5
+
+
+def local_mean(x_BxHxWxC: jax.Array, window: int) -> jax.Array:
+  """Mean over each pixel's `window` x `window` neighbourhood (rows y - (window - 1) // 2 ..
+  y + window // 2, columns alike), of the pixels that exist (clipped at the borders)."""
+  lo, hi = (window - 1) // 2, window // 2
+  pad = ((0, 0), (lo, hi), (lo, hi), (0, 0))
+
+  def box(v):
+    return jax.lax.reduce_window(v, 0.0, jax.lax.add, (1, window, window, 1), (1, 1, 1, 1), pad)
+
+  return box(x_BxHxWxC) / box(jnp.ones((1,) + x_BxHxWxC.shape[1:], x_BxHxWxC.dtype))
+
+
+def pixel_descriptor(x_BxHxWx1: jax.Array, window: int = 4) -> jax.Array:
+  """A training-free descriptor: the high-passed image (each pixel minus its
+  `window` x `window` local mean, as `local_mean`), flattened, zero-mean, L2-normalised.
+  Local mean removal discards a season's slowly varying shading and keeps edges."""
+  x = x_BxHxWx1.astype(jnp.float32)
+  hp = (x - local_mean(x, window)).reshape(x.shape[0], -1)
+  return l2_normalize(hp - hp.mean(axis=1, keepdims=True))
+
+
+def hog_descriptor(x_BxHxWx1: jax.Array, orientations: int = 9, cell: int = 8, block: int = 2,
+                   eps: float = 1e-5) -> jax.Array:
+  """HOG as `lcd_jax.eval.baselines.hog` (central differences, unsigned orientation
+  hard-binned, mean magnitude per cell, block x block cell blocks L2-Hys), in JAX,
+  of images in [0, 1] (scaled to 0..255 as that baseline's uint8 input), L2-normalised."""
+  x = x_BxHxWx1[..., 0].astype(jnp.float32) * 255.0
+  n, h, w = x.shape
+  ch, cw = h // cell, w // cell
+  g_row = jnp.zeros_like(x).at[:, 1:-1, :].set(x[:, 2:, :] - x[:, :-2, :])
+  g_col = jnp.zeros_like(x).at[:, :, 1:-1].set(x[:, :, 2:] - x[:, :, :-2])
+  mag = jnp.hypot(g_col, g_row)[:, :ch * cell, :cw * cell]
+  ang = jnp.mod(jnp.rad2deg(jnp.arctan2(g_row, g_col)), 180.0)[:, :ch * cell, :cw * cell]
+  bins = jnp.minimum((ang * (orientations / 180.0)).astype(jnp.int32), orientations - 1)
+  votes = jax.nn.one_hot(bins, orientations, dtype=jnp.float32) * mag[..., None]
+  hist = votes.reshape(n, ch, cell, cw, cell, orientations).sum(axis=(2, 4)) / (cell * cell)
+  br, bc = ch - block + 1, cw - block + 1
+  blocks = jnp.stack([hist[:, r:r + br, c:c + bc] for r in range(block) for c in range(block)], axis=3)
+  blocks = blocks.reshape(n, br, bc, -1)
+  out = blocks / jnp.sqrt(jnp.sum(blocks ** 2, axis=-1, keepdims=True) + eps ** 2)
+  out = jnp.minimum(out, 0.2)
+  out = out / jnp.sqrt(jnp.sum(out ** 2, axis=-1, keepdims=True) + eps ** 2)
+  return l2_normalize(out.reshape(n, -1))
+
+
+def hshift(x_BxHxWxC: jax.Array, dx: int) -> jax.Array:
+  """The images moved `dx` pixels left (dx < 0: right), edges replicated: out[..., j, :] = x[..., j + dx, :]."""
+  if dx == 0:
+    return x_BxHxWxC
+  p, w = abs(int(dx)), x_BxHxWxC.shape[2]
+  padded = jnp.pad(x_BxHxWxC, ((0, 0), (0, 0), (p, p), (0, 0)), mode="edge")
+  return padded[:, :, p + dx:p + dx + w]
+
+
+def join_members(es: list) -> jax.Array:
+  """Ensemble members' unit embeddings -> one unit vector [e_1, ..., e_M] / sqrt(M)
+  (its squared distances: the mean of the members')."""
+  return es[0] if len(es) == 1 else jnp.concatenate(es, axis=-1) / jnp.sqrt(float(len(es)))
 
 
 def _dropout(module: nn.Module, x: jax.Array, rate: float, train: bool) -> jax.Array:
@@ -152,6 +242,14 @@ class SiameseNet(nn.Module):
   input_norm: str = "none"
   activation: str = "elu"     # of the encoder's convs; must match an autoencoder it starts from
   branch_feature: str = "code"  # code: the LCA code (seed 000); high: the pre-LCA maps
+  patch_window: int = 8       # input_norm=patch / patch_raw: neighbourhood side in pixels
+  patch_eps: float = 0.02     # input_norm=patch / patch_raw: added to the local std
+  pixel_weight: float = 0.0   # > 0 (embedding head): descriptor = [sqrt(1 - w) e, sqrt(w) pixel_descriptor]
+  pixel_window: int = 4       # pixel_weight > 0: the high-pass window of `pixel_descriptor`
+  hog_weight: float = 0.0     # > 0 (embedding head): HOG (`hog_descriptor`) fused in too, with this weight
+  pixel_in_loss: bool = False  # pixel_weight > 0: train on the fused distance too (else: e alone)
+  tta_shifts: Sequence[int] = ()  # embedding head, not training: e averaged over these horizontal shifts
+  members: int = 1            # embedding head: > 1 trains an ensemble of (encoder, head) pairs, e joined
 
   @property
   def feature_dim(self) -> int:
@@ -170,20 +268,61 @@ class SiameseNet(nn.Module):
       self.head_module = ConcatHead(self.feature_dim, tuple(self.hidden), self.dropout, name="head")
     else:
       self.head_module = EmbeddingHead(self.embed_dim, self.distance, self.dropout, name="head")
+    # members > 1 (embedding head): more (encoder, head) pairs of their own initialisation: an ensemble
+    self.extra_encoders = [Encoder(self.stages, self.lca_dim, activation=self.activation, name=f"encoder{m}")
+                           for m in range(1, int(self.members))]
+    self.extra_heads = [EmbeddingHead(self.embed_dim, self.distance, self.dropout, name=f"head{m}")
+                        for m in range(1, int(self.members))]
 
-  def branch(self, x_BxHxWx1: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(f_BxD L2-normalised code, pre-LCA maps flattened)."""
+  def branch(self, x_BxHxWx1: jax.Array, member: int = 0) -> tuple[jax.Array, jax.Array]:
+    """(f_BxD L2-normalised code, pre-LCA maps flattened) of ensemble member `member`."""
     if self.input_norm == "standardize":
       x_BxHxWx1 = standardize(x_BxHxWx1)
-    code, inter = self.encoder(x_BxHxWx1)
+    elif self.input_norm in ("patch", "patch_raw"):
+      pn = patch_normalize(x_BxHxWx1, self.patch_window, self.patch_eps)
+      x_BxHxWx1 = pn if self.input_norm == "patch" else jnp.concatenate([pn, x_BxHxWx1], axis=-1)
+    code, inter = (self.encoder if member == 0 else self.extra_encoders[member - 1])(x_BxHxWx1)
     b = code.shape[0]
     high = inter["pre_lca"].reshape(b, -1)
     return l2_normalize(high if self.branch_feature == "high" else code.reshape(b, -1)), high
 
+  def fuse(self, e_BxE: jax.Array, x_BxHxWx1: jax.Array) -> jax.Array:
+    """pixel_weight w > 0 (and / or hog_weight v > 0): [sqrt(1 - w - v) e, sqrt(w) p, sqrt(v) h]
+    (unit norm), so that the squared euclidean distance (and the cosine) is that mix of the
+    embedding's, the pixel descriptor's and HOG's."""
+    w, v = float(self.pixel_weight), float(self.hog_weight)
+    if w <= 0 and v <= 0:
+      return e_BxE
+    parts = [jnp.sqrt(1.0 - w - v) * e_BxE]
+    if w > 0:
+      parts.append(jnp.sqrt(w) * pixel_descriptor(x_BxHxWx1, self.pixel_window))
+    if v > 0:
+      parts.append(jnp.sqrt(v) * hog_descriptor(x_BxHxWx1))
+    return jnp.concatenate(parts, axis=-1)
+
+  def member_embeddings(self, x_BxHxWx1: jax.Array, train: bool = False) -> list:
+    """[e_m (B, E)] of every ensemble member (one for members=1)."""
+    heads = [self.head_module] + list(self.extra_heads)
+    return [heads[m].embed(self.branch(x_BxHxWx1, m)[0], train) for m in range(int(self.members))]
+
+  def embed_eval(self, x_BxHxWx1: jax.Array) -> jax.Array:
+    """e, or with `tta_shifts` the L2-normalised mean of e over those horizontal shifts (per member)."""
+    shifts = tuple(int(v) for v in self.tta_shifts) or (0,)
+    if shifts == (0,):
+      return join_members(self.member_embeddings(x_BxHxWx1))
+    per_shift = [self.member_embeddings(hshift(x_BxHxWx1, dx)) for dx in shifts]
+    return join_members([l2_normalize(sum(es[m] for es in per_shift)) for m in range(int(self.members))])
+
   def __call__(self, x_BxHxWx1: jax.Array, train: bool = False) -> jax.Array:
-    """Training descriptor: f (concat) or e (embedding), with dropout when `train`."""
-    f, _ = self.branch(x_BxHxWx1)
-    return f if self.head == "concat" else self.head_module.embed(f, train)
+    """The descriptor: f (concat head) or, embedding head, e fused with the pixel
+    descriptor when pixel_weight > 0. `train`: with dropout, no test-time shifts,
+    and fused only with pixel_in_loss (else e alone is trained)."""
+    if self.head == "concat":
+      return self.branch(x_BxHxWx1)[0]
+    if train:
+      e = join_members(self.member_embeddings(x_BxHxWx1, True))
+      return self.fuse(e, x_BxHxWx1) if self.pixel_in_loss else e
+    return self.fuse(self.embed_eval(x_BxHxWx1), x_BxHxWx1)
 
   def describe(self, x_BxHxWx1: jax.Array) -> jax.Array:
     return self(x_BxHxWx1, train=False)
@@ -195,8 +334,7 @@ class SiameseNet(nn.Module):
 
   def features(self, x_BxHxWx1: jax.Array) -> dict:
     f, high = self.branch(x_BxHxWx1)
-    low = f if self.head == "concat" else self.head_module.embed(f)
-    return {"low": low, "high": l2_normalize(high)}
+    return {"low": f if self.head == "concat" else self(x_BxHxWx1), "high": l2_normalize(high)}
 
   def pair_logits(self, za_BxD: jax.Array, zb_BxD: jax.Array, train: bool = False) -> jax.Array:
     """Logit of "same place" for aligned descriptor pairs (both heads)."""
@@ -238,6 +376,30 @@ def build_siamese(model_config) -> SiameseNet:
   branch_feature = str(model_config.get("branch_feature", "code"))
   require(branch_feature in BRANCH_FEATURES,
           f"config.model.branch_feature={branch_feature!r}: use one of {', '.join(BRANCH_FEATURES)}")
+  patch_window = int(model_config.get("patch_window", 8))
+  patch_eps = float(model_config.get("patch_eps", 0.02))
+  require(patch_window >= 1 and patch_eps > 0,
+          f"config.model.patch_window={patch_window}, patch_eps={patch_eps}: need a window of >= 1 pixel "
+          "and a positive eps")
+  pixel_weight = float(model_config.get("pixel_weight", 0.0))
+  pixel_window = int(model_config.get("pixel_window", 4))
+  require(0.0 <= pixel_weight < 1.0 and pixel_window >= 1,
+          f"config.model.pixel_weight={pixel_weight}, pixel_window={pixel_window}: need a weight in [0, 1) "
+          "and a window of >= 1 pixel")
+  hog_weight = float(model_config.get("hog_weight", 0.0))
+  require(hog_weight >= 0.0 and pixel_weight + hog_weight < 1.0,
+          f"config.model.pixel_weight={pixel_weight} + hog_weight={hog_weight}: weights >= 0 summing to under 1")
+  require(pixel_weight + hog_weight == 0.0 or (head == "embedding" and distance != "mahalanobis"),
+          f"config.model.pixel_weight={pixel_weight} / hog_weight={hog_weight} fuse the embedding with "
+          "hand-made descriptors: that needs model.head=embedding with distance euclidean or cosine")
+  tta_shifts = _ints(model_config.get("tta_shifts", ()))
+  w = int(model_config.input_size[1])
+  require(all(abs(v) < w for v in tta_shifts), f"config.model.tta_shifts={tta_shifts}: shifts must be under the "
+                                               f"image width ({w} pixels)")
+  members = int(model_config.get("members", 1))
+  require(members >= 1 and (members == 1 or (head == "embedding" and distance != "mahalanobis")),
+          f"config.model.members={members}: an ensemble (> 1) needs model.head=embedding with distance "
+          "euclidean or cosine")
   hidden = _ints(model_config.hidden)
   require(len(hidden) >= 1 and min(hidden) > 0,
           f"config.model.hidden={model_config.hidden}: give the positive widths of the hidden dense layers")
@@ -246,4 +408,7 @@ def build_siamese(model_config) -> SiameseNet:
                     lca_dim=int(model_config.lca_dim), head=head, hidden=hidden,
                     embed_dim=int(model_config.embed_dim), distance=distance, dropout=dropout,
                     input_norm=input_norm, activation=str(model_config.get("activation", "elu")),
-                    branch_feature=branch_feature)
+                    branch_feature=branch_feature, patch_window=patch_window, patch_eps=patch_eps,
+                    pixel_weight=pixel_weight, pixel_window=pixel_window, hog_weight=hog_weight,
+                    pixel_in_loss=bool(model_config.get("pixel_in_loss", False)), tta_shifts=tta_shifts,
+                    members=members)

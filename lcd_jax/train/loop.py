@@ -40,8 +40,17 @@ def data_mesh() -> jax.sharding.Mesh:
   return jax.make_mesh((jax.device_count(),), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
 
 
+def run_once_options() -> dict:
+  """jit options for code run once (initialisation): XLA:CPU's optimiser spends
+  ~40 s on the initialisers' random-number kernels; unoptimised they compile in ~3 s."""
+  return {"compiler_options": {"xla_backend_optimization_level": 0}} if jax.default_backend() == "cpu" else {}
+
+
 def create_state(task, module, config, rng) -> TrainState:
-  params = task.init_params(module, rng, config)
+  if isinstance(rng, jax.core.Tracer):  # under jax.eval_shape (restoring): shapes only, nothing compiles
+    params = task.init_params(module, rng, config)
+  else:  # one cheap unoptimised compile
+    params = jax.jit(lambda r: task.init_params(module, r, config), **run_once_options())(rng)
   return TrainState.create(apply_fn=module.apply, params=params, tx=make_optimizer(config))
 
 
@@ -49,7 +58,7 @@ def abstract_state(config) -> TrainState:
   """Shapes of the train state of `config`, for restoring checkpoints."""
   task = tasks.get(config.task)
   module = task.build_model(config)
-  return jax.eval_shape(lambda: create_state(task, module, config, jax.random.key(0)))
+  return jax.eval_shape(lambda r: create_state(task, module, config, r), jax.random.key(0))
 
 
 def _check_config(workdir: str, config) -> None:
@@ -101,10 +110,10 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
   start = mngr.latest_step()
   if start is None:
     state = create_state(task, module, config, init_rng)
-    state = state.replace(params=task.warm_start(state.params, config))
+    state = state.replace(params=task.warm_start(state.params, config, workdir=workdir))
     start = 0
   else:
-    state = checkpoint.restore(mngr, jax.eval_shape(lambda: create_state(task, module, config, init_rng)), start)
+    state = checkpoint.restore(mngr, jax.eval_shape(lambda r: create_state(task, module, config, r), init_rng), start)
   state = jax.device_put(state, replicated)
   metrics_path = os.path.join(workdir, "metrics.jsonl")
   _rewind_metrics(metrics_path, start)

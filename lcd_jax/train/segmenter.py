@@ -61,7 +61,7 @@ def init_params(module, rng, config):
   return module.init(rng, jnp.zeros((1, h, w, 1), jnp.float32))["params"]
 
 
-def warm_start(params, config):
+def warm_start(params, config, workdir=None):
   return params
 
 

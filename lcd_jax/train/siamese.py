@@ -34,12 +34,6 @@ INITS = ("scratch", "autoencoder")
 PRETRAIN_SUBDIR = "pretrain"
 
 
-def _run_once_options() -> dict:
-  """jit options for code run once (initialisation): XLA:CPU's optimiser spends
-  ~40 s on the initialisers' random-number kernels; unoptimised they compile in ~3 s."""
-  return {"compiler_options": {"xla_backend_optimization_level": 0}} if jax.default_backend() == "cpu" else {}
-
-
 def _size(config) -> tuple[int, int]:
   return tuple(int(v) for v in config.model.input_size)
 
@@ -89,10 +83,7 @@ def prepare(config):
 def init_params(module, rng, config):
   h, w = _size(config)
   x = jnp.zeros((2, h, w, 1), jnp.float32)
-  init = lambda r: module.init(r, x, method="initialize")["params"]  # noqa: E731
-  if isinstance(rng, jax.core.Tracer):  # inside jax.eval_shape (restoring): shapes only, nothing compiles
-    return init(rng)
-  return jax.jit(init, **_run_once_options())(rng)
+  return module.init(rng, x, method="initialize")["params"]
 
 
 # --------------------------------------------------------------------------- initialisation
@@ -176,6 +167,23 @@ def cutout(rng: jax.Array, x_BxHxW: jax.Array, fraction: float) -> jax.Array:
   return jnp.where(box_BxHxW, x_BxHxW.mean(axis=(1, 2), keepdims=True), x_BxHxW)
 
 
+def gamma_jitter(rng: jax.Array, x_BxHxW: jax.Array, amount: float) -> jax.Array:
+  """Per image x ** g, log g ~ U(-amount, amount): a non-linear change of tone
+  (snow, low sun) that brightness / contrast jitter cannot make. x in [0, 1]."""
+  g_B = jnp.exp(jax.random.uniform(rng, (x_BxHxW.shape[0],), minval=-amount, maxval=amount))
+  return jnp.power(jnp.clip(x_BxHxW, 1e-6, 1.0), g_B[:, None, None])
+
+
+def blur_jitter(rng: jax.Array, x_BxHxW: jax.Array, amount: float) -> jax.Array:
+  """Per image a blend towards its [1, 2, 1] / 4 (separable, edge-replicated) 3 x 3 blur,
+  by a weight ~ U(0, amount): focus, motion and snow-softened detail."""
+  p = jnp.pad(x_BxHxW, ((0, 0), (1, 1), (1, 1)), mode="edge")
+  v = 0.25 * p[:, :-2] + 0.5 * p[:, 1:-1] + 0.25 * p[:, 2:]
+  blurred = 0.25 * v[:, :, :-2] + 0.5 * v[:, :, 1:-1] + 0.25 * v[:, :, 2:]
+  a_B = jax.random.uniform(rng, (x_BxHxW.shape[0],), minval=0.0, maxval=amount)[:, None, None]
+  return x_BxHxW + a_B * (blurred - x_BxHxW)
+
+
 def loss_fn(module, config):
   kind, margin, augment = config.loss, float(config.margin), config.augment
   mining = losses.MINING.get(config.mining)
@@ -185,6 +193,11 @@ def loss_fn(module, config):
     if augment.enabled:
       from lcd_jax.data.preprocess import augment_batch
       k_photo, k_cut = jax.random.split(rng)
+      k_gamma, k_blur = jax.random.split(jax.random.fold_in(rng, 1))  # old configs keep their keys
+      if float(augment.get("gamma", 0.0)) > 0:
+        x = gamma_jitter(k_gamma, x, float(augment.gamma))
+      if float(augment.get("blur", 0.0)) > 0:
+        x = blur_jitter(k_blur, x, float(augment.blur))
       x = augment_batch(k_photo, x, brightness=float(augment.brightness), contrast=float(augment.contrast),
                         shift=int(augment.shift))
       if float(augment.cutout) > 0:
@@ -194,10 +207,20 @@ def loss_fn(module, config):
   def fn(params, batch, rng):
     k_aug, k_drop = jax.random.split(rng)
     variables = {"params": params}
-    if kind == "triplet":
+    if kind == "triplet" and int(module.members) > 1:  # an ensemble: every member on its own distances
+      es = module.apply(variables, aug(k_aug, batch["x"]), train=True, method="member_embeddings",
+                        rngs={"dropout": k_drop})
+      per = [mining(module.apply(variables, e, e, method="distance_matrix"), batch["pos"], batch["neg"], margin)
+             for e in es]
+      loss, active = sum(l for l, _ in per) / len(per), sum(a for _, a in per) / len(per)
+      from lcd_jax.models.siamese import join_members
+      z = join_members(es)
+      D = module.apply(variables, z, z, method="distance_matrix")
+    elif kind == "triplet":
       z = module.apply(variables, aug(k_aug, batch["x"]), train=True, rngs={"dropout": k_drop})
       D = module.apply(variables, z, z, method="distance_matrix")
       loss, active = mining(D, batch["pos"], batch["neg"], margin)
+    if kind == "triplet":
       d_pos = jnp.sum(jnp.where(batch["pos"], D, 0.0)) / jnp.maximum(jnp.sum(batch["pos"]), 1)
       d_neg = jnp.sum(jnp.where(batch["neg"], D, 0.0)) / jnp.maximum(jnp.sum(batch["neg"]), 1)
       return loss, {"active": active, "d_pos": d_pos, "d_neg": d_neg}
@@ -272,8 +295,14 @@ def evaluate(model, dataset: Dataset, config) -> dict:
 def finish(module, params, config, data, workdir):
   from lcd_jax.api import Model
   model = Model(config=config, module=module, variables={"params": params})
-  out = {"val": evaluate(model, load_dataset(config.data, split="val"), config)}
-  atomic_write_json(os.path.join(workdir, "val_metrics.json"), out["val"])
+  out = {}
+  val = load_dataset(config.data, split="val")
+  if val.gt is not None and val.gt.any():
+    out["val"] = evaluate(model, val, config)
+    atomic_write_json(os.path.join(workdir, "val_metrics.json"), out["val"])
+  else:
+    print(f"{config.data}: its validation split has no loop closures; no val_metrics.json "
+          f"(evaluate with lcd eval --workdir {workdir} --dataset SPEC)")
   if data.get("tune") is not None:
     out["tune"] = evaluate(model, data["tune"], config)
     atomic_write_json(os.path.join(workdir, "tune_metrics.json"), out["tune"])

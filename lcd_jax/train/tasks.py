@@ -3,7 +3,7 @@
   build_model(config) -> flax module
   prepare(config) -> data                      # loaded once per run
   init_params(module, rng, config) -> params   # random init, shapes only depend on config
-  warm_start(params, config) -> params         # e.g. encoder weights from an autoencoder workdir
+  warm_start(params, config, workdir) -> params   # e.g. encoder weights from an autoencoder workdir
   loss_fn(module, config) -> fn(params, batch, rng) -> (loss, metrics)
   get_batch(data, config, step) -> dict of numpy arrays   # deterministic in (seed, step)
   finish(module, params, config, data, workdir) -> dict   # pictures, quick evaluation

@@ -1,0 +1,22 @@
+"""`make demo`'s job end to end on a tiny world: every promised file, a table with the model,
+the detector and the baselines."""
+
+import json
+import os
+
+from lcd_jax.demo import run_demo
+
+
+def test_demo_writes_every_output(tmp_path):
+  workdir = str(tmp_path / "demo")
+  summary = run_demo(workdir, steps=3, train_spec="synthetic:frames=300,seed=1,blocks=2,loops=3,speed=0.5,size=32x64,exclude=20",
+                     eval_spec="synthetic:frames=240,seed=0,blocks=2,loops=1,speed=0.5,size=32x64,exclude=20", baselines=("raw",), overrides={"model.input_size": (32, 64), "batch_size": 8})
+  methods = [r["method"] for r in summary["rows"]]
+  assert methods[:2] == ["model", "detector"] and "raw" in methods
+  for name in ("eval.json", "eval_pr.png", "eval_similarity.png", "world_frames.png", "world_gt.png",
+               "model/config.json", "model/train_summary.json"):
+    assert os.path.getsize(os.path.join(workdir, name)) > 0, name
+  with open(os.path.join(workdir, "eval.json")) as f:
+    written = json.load(f)
+  assert [r["method"] for r in written["rows"]] == methods
+  assert all(0.0 <= r["r_at_1"] <= 1.0 for r in written["rows"])

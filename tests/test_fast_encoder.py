@@ -1,0 +1,240 @@
+"""The fast DeconvNet path (lcd_jax/models/fast_conv.py) computes the plain Flax model.
+
+Same parameter tree and initial values, every intermediate within float32
+tolerance, switches identical (exact ties: first max wins in both), gradients
+within 1e-4 relative, for every activation, batch sizes that need padding to
+whole tiles, other stage widths, and under jit / vmap. If one of these fails
+after a change to fast_conv.py, the fast path no longer computes the same
+function: fix it, do not loosen the tolerance.
+
+Two window values within float rounding of each other (a "near tie", not an
+exact one) may pick different switches in the two paths, as their sums differ
+in the last bit; `_assert_no_near_ties` guards the fixtures against that (pick
+another seed if it fires).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from lcd_jax.models import fast_conv, switch_pool
+from lcd_jax.models.deconvnet import DeconvNetAE, use_fast
+
+SIZE = (8, 24)
+ATOL = 1e-5
+
+
+def _params(module, seed=0, size=SIZE):
+  """Random variables of `module` (normal, fan-in scaled, non-zero biases) without module.init:
+  jitting the threefry draws of a whole init takes ~20 s on this CPU."""
+  shapes = jax.eval_shape(module.init, jax.random.key(0), jnp.zeros((1,) + size + (1,)))
+  rng = np.random.default_rng(seed)
+
+  def fill(a):
+    fan_in = int(np.prod(a.shape[:-1])) if len(a.shape) > 1 else 1
+    return jnp.asarray(rng.standard_normal(a.shape).astype(np.float32) / np.sqrt(max(fan_in, 1) / 2.0)
+                       + (0.05 if len(a.shape) == 1 else 0.0))
+  return jax.tree.map(fill, shapes)
+
+
+def _images(n, seed=1, size=SIZE):
+  return jnp.asarray(np.random.default_rng(seed).random((n,) + size + (1,), np.float32))
+
+
+def _pair(**kw):
+  plain = DeconvNetAE(input_size=kw.pop("input_size", SIZE), impl="plain", **kw)
+  return plain, plain.clone(impl="fast")
+
+
+def _assert_no_near_ties(inter, stages=((2, 3), (5, 8), (5,))):
+  """No pooling window whose two largest values differ by a hair (but are not equal)."""
+  n = 0
+  for s, widths in enumerate(stages):
+    n += len(widths)
+    y = np.asarray(inter[f"conv{n}"])
+    b, h, w, c = y.shape
+    win = np.sort(y.reshape(b, h // 2, 2, w // 2, 2, c).transpose(0, 1, 3, 5, 2, 4).reshape(-1, 4), axis=1)
+    gap = win[:, 3] - win[:, 2]
+    near = (gap > 0) & (gap < 1e-5 * np.maximum(np.abs(win[:, 3]), 1e-3))
+    assert not near.any(), f"fixture has {near.sum()} near-tie pooling windows after conv{n}: change its seed"
+
+
+def _assert_same_outputs(plain_out, fast_out):
+  (rp, ip), (rf, if_) = plain_out, fast_out
+  np.testing.assert_allclose(rf, rp, atol=ATOL)
+  for key, val in ip.items():
+    if key == "switches":
+      for a, b in zip(val, if_[key]):
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(a), err_msg="switches differ")
+    else:
+      assert if_[key].shape == val.shape, key
+      np.testing.assert_allclose(if_[key], val, atol=ATOL, err_msg=key)
+
+
+def _assert_grads_close(gp, gf):
+  for path, a in jax.tree_util.tree_flatten_with_path(gp)[0]:
+    b = gf
+    for k in path:
+      b = b[k.key]
+    scale = float(jnp.abs(a).max()) + 1e-12
+    assert float(jnp.abs(a - b).max()) <= 1e-4 * scale, f"gradient of {jax.tree_util.keystr(path)} differs"
+
+
+def test_same_parameter_tree_and_initialisers():
+  plain, fast = _pair()
+  x = jnp.zeros((1,) + SIZE + (1,))
+  tp, tf = jax.eval_shape(plain.init, jax.random.key(0), x), jax.eval_shape(fast.init, jax.random.key(0), x)
+  assert jax.tree.structure(tp) == jax.tree.structure(tf)
+  assert jax.tree.leaves(jax.tree.map(lambda a, b: a.shape == b.shape, tp, tf)) == [True] * len(jax.tree.leaves(tp))
+  # ConvParams draws like nn.Conv / nn.ConvTranspose: same names, order, initialisers, hence values.
+  import flax.linen as nn
+  from lcd_jax.models.deconvnet import ConvParams
+  xc = jnp.zeros((1, 4, 4, 3))
+  for ref in (nn.Conv(5, (3, 3), padding=1), nn.ConvTranspose(5, (3, 3), padding="SAME")):
+    a = ref.init(jax.random.key(7), xc)
+    b = ConvParams(5, 3).init(jax.random.key(7))
+    jax.tree.map(np.testing.assert_array_equal, a, b)
+
+
+def _loss_and_maps(module):
+  def fn(params, x):
+    recon, inter = module.apply({"params": params}, x)
+    return jnp.mean((recon - x) ** 2), (recon, inter)
+  return jax.jit(jax.value_and_grad(fn, has_aux=True))
+
+
+def test_same_outputs_and_gradients():
+  plain, _ = _pair()
+  fast = DeconvNetAE(input_size=SIZE, impl="fast", tile=4)
+  x = _images(6)   # two tiles of 4, the second padded
+  v = _params(plain)
+  (_, out_p), g_p = _loss_and_maps(plain)(v["params"], x)
+  (_, out_f), g_f = _loss_and_maps(fast)(v["params"], x)
+  _assert_no_near_ties(out_p[1])
+  _assert_same_outputs(out_p, out_f)
+  _assert_grads_close(g_p, g_f)
+
+
+@pytest.mark.parametrize("activation,n,tile", [("leaky_relu", 21, 16)])
+def test_features_for_every_activation_batch_and_tile(activation, n, tile):
+  """Descriptors do not depend on which of two tied elements is the switch."""
+  plain = DeconvNetAE(input_size=SIZE, impl="plain", activation=activation)
+  fast = plain.clone(impl="fast", tile=tile)
+  x = _images(n, seed=n)
+  v = _params(plain, seed=n)
+  a = jax.jit(lambda v, x: plain.apply(v, x, method="features"))(v, x)
+  b = jax.jit(lambda v, x: fast.apply(v, x, method="features"))(v, x)
+  jax.tree.map(lambda p, f: np.testing.assert_allclose(f, p, atol=ATOL), a, b)
+
+
+@pytest.mark.parametrize("activation", ["relu", "leaky_relu", None])
+def test_conv_gradient_for_every_activation(activation):
+  rng = np.random.default_rng(5)
+  x = jnp.asarray(rng.standard_normal((2, 6, 10, 3)).astype(np.float32))
+  k = jnp.asarray(rng.standard_normal((3, 3, 2, 4)).astype(np.float32))
+  b = jnp.asarray(rng.standard_normal(4).astype(np.float32))
+  act = {"relu": jax.nn.relu, "leaky_relu": lambda y: jax.nn.leaky_relu(y, 0.1), None: lambda y: y}[activation]
+  ref = lambda x, k, b: act(jax.lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)),
+                                                         dimension_numbers=("CHWN", "HWIO", "CHWN")) + b[:, None, None, None])
+  fast = lambda x, k, b: fast_conv.conv3x3(x, k, b, activation)
+  np.testing.assert_allclose(fast(x, k, b), ref(x, k, b), atol=ATOL)
+  g = jnp.asarray(rng.standard_normal((4, 6, 10, 3)).astype(np.float32))
+  for a, c in zip(jax.vjp(ref, x, k, b)[1](g), jax.vjp(fast, x, k, b)[1](g)):
+    np.testing.assert_allclose(c, a, atol=1e-4 * float(jnp.abs(a).max()))
+
+
+def test_ties_route_like_the_plain_pool():
+  """ReLU zeros and repeated pixels make ties in every pooling window: first max wins, gradients agree."""
+  stages, size = ((3,), (4, 6)), (16, 24)   # other widths, one and two convs per stage
+  plain, fast = _pair(input_size=size, stages=stages, lca_dim=4, activation="relu")
+  blocks = np.random.default_rng(4).integers(0, 3, (2, size[0] // 8, size[1] // 8)) / 2.0
+  x = np.repeat(np.repeat(blocks, 8, axis=1), 8, axis=2)[..., None].astype(np.float32)  # flat 8x8 blocks
+  x = jnp.asarray(np.concatenate([np.zeros_like(x[:1]), x]))                           # + an all-black frame
+  v = _params(plain, seed=2, size=size)
+  (_, out_p), g_p = _loss_and_maps(plain)(v["params"], x)
+  (_, out_f), g_f = _loss_and_maps(fast)(v["params"], x)
+  _assert_no_near_ties(out_p[1], stages)
+  _assert_same_outputs(out_p, out_f)
+  _assert_grads_close(g_p, g_f)
+
+
+def test_fast_decoder_takes_nhwc_switches():
+  plain, fast = _pair()
+  x = _images(3)
+  v = _params(plain)
+  code, enc = jax.jit(lambda v, x: plain.apply(v, x, method=lambda m, x: m.encoder(x)))(v, x)
+  dec = lambda m: jax.jit(lambda v, c, s: m.apply(v, c, s, method=lambda m, c, s: m.decoder(c, s))[0])
+  out_p = dec(plain)(v, code, enc["switches"])
+  out_f = dec(fast)(v, code, enc["switches"])
+  np.testing.assert_allclose(out_f, out_p, atol=ATOL)
+
+
+def test_vmap_over_the_fast_encoder():
+  plain, fast = _pair()
+  x = _images(6).reshape(2, 3, *SIZE, 1)
+  v = _params(plain)
+  a = jax.jit(jax.vmap(lambda xx: plain.apply(v, xx, method="describe")))(x)
+  b = jax.jit(jax.vmap(lambda xx: fast.apply(v, xx, method="describe")))(x)
+  np.testing.assert_allclose(b, a, atol=ATOL)
+
+
+def test_conv3x3_and_fused_pool_match_lax():
+  rng = np.random.default_rng(0)
+  x_nhwc = jnp.asarray(rng.standard_normal((3, 6, 10, 4)).astype(np.float32))
+  k = jnp.asarray(rng.standard_normal((3, 3, 4, 5)).astype(np.float32))
+  b = jnp.asarray(rng.standard_normal(5).astype(np.float32))
+
+  def ref(x_nhwc, k, b):
+    y = jax.lax.conv_general_dilated(x_nhwc, k, (1, 1), ((1, 1), (1, 1)),
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC")) + b
+    return jax.nn.elu(y)
+
+  def fast(x_nhwc, k, b):
+    return fast_conv.from_cmajor(fast_conv.conv3x3(fast_conv.to_cmajor(x_nhwc), k, b, "elu"))
+
+  np.testing.assert_allclose(fast(x_nhwc, k, b), ref(x_nhwc, k, b), atol=ATOL)
+  g = jnp.asarray(rng.standard_normal((3, 6, 10, 5)).astype(np.float32))
+  gr = jax.vjp(ref, x_nhwc, k, b)[1](g)
+  gf = jax.vjp(fast, x_nhwc, k, b)[1](g)
+  for a, c in zip(gr, gf):
+    np.testing.assert_allclose(c, a, atol=1e-4 * float(jnp.abs(a).max()))
+
+  pooled_ref, sw_ref = switch_pool.max_pool_with_switches(ref(x_nhwc, k, b))
+  pooled, sw = jax.jit(lambda x: fast_conv.conv3x3_pool(fast_conv.to_cmajor(x), k, b, "elu"))(x_nhwc)
+  np.testing.assert_allclose(fast_conv.from_cmajor(pooled), pooled_ref, atol=ATOL)
+  np.testing.assert_array_equal(fast_conv.from_cmajor(sw), sw_ref)
+
+
+def test_unpool_and_pool_gradients_match_switch_pool():
+  rng = np.random.default_rng(1)
+  x = jnp.asarray(rng.integers(0, 3, (2, 6, 8, 3)).astype(np.float32))   # small integers: ties
+  p_ref = lambda x: switch_pool.max_pool_with_switches(x)[0]
+  p_fast = lambda x: fast_conv.from_cmajor(fast_conv.max_pool_with_switches(fast_conv.to_cmajor(x))[0])
+  np.testing.assert_array_equal(p_fast(x), p_ref(x))
+  g = jnp.asarray(rng.standard_normal((2, 3, 4, 3)).astype(np.float32))
+  np.testing.assert_array_equal(jax.vjp(p_fast, x)[1](g)[0], jax.vjp(p_ref, x)[1](g)[0])
+  sw = switch_pool.max_pool_with_switches(x)[1]
+  u_ref = lambda y: switch_pool.unpool(y, sw)
+  u_fast = lambda y: fast_conv.from_cmajor(fast_conv.unpool(fast_conv.to_cmajor(y), fast_conv.to_cmajor(sw)))
+  np.testing.assert_array_equal(u_fast(g), u_ref(g))
+  gu = jnp.asarray(rng.standard_normal((2, 6, 8, 3)).astype(np.float32))
+  np.testing.assert_array_equal(jax.vjp(u_fast, g)[1](gu)[0], jax.vjp(u_ref, g)[1](gu)[0])
+
+
+def test_elu_matches_flax_elu():
+  x = jnp.asarray(np.concatenate([np.linspace(-120, 8, 20001), -np.logspace(-8, 1, 301)]).astype(np.float32))
+  np.testing.assert_allclose(fast_conv.elu(x), jax.nn.elu(x), atol=2e-7, rtol=0)
+  ga = jax.grad(lambda x: jnp.sum(fast_conv.elu(x)))(x)
+  gb = jax.grad(lambda x: jnp.sum(jax.nn.elu(x)))(x)
+  np.testing.assert_allclose(ga, gb, atol=2e-7, rtol=0)
+
+
+def test_auto_choice():
+  assert use_fast("auto", ((2, 3), (5, 8), (5,)), (96, 336))
+  assert not use_fast("auto", ((2, 3), (5, 8), (5,)), (8, 24))
+  assert not use_fast("auto", ((2, 3), (5, 8), (5,)), (32, 64))      # small: compile time dominates
+  assert not use_fast("auto", ((32,), (64,)), (96, 336))               # wide convs: XLA's own conv
+  assert use_fast("fast", ((32,), (64,)), (8, 8)) and not use_fast("plain", ((2,),), (96, 336))
+  with pytest.raises(ValueError, match="impl"):
+    use_fast("quick", ((2,),), (96, 336))
