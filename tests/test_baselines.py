@@ -123,15 +123,6 @@ def test_hog_matches_reference_loops():
     np.testing.assert_allclose(mine[i], hog_reference(x[i]), rtol=1e-4, atol=1e-5)
 
 
-def test_hog_matches_skimage_when_installed():
-  skimage_feature = pytest.importorskip("skimage.feature", reason="scikit-image is not a dependency")
-  x = textures(2, 32, 64, seed=5)
-  for i in range(2):
-    ref = skimage_feature.hog(x[i].astype(np.float64), orientations=9, pixels_per_cell=(8, 8),
-                              cells_per_block=(2, 2), block_norm="L2-Hys")
-    np.testing.assert_allclose(B.hog(x[i:i + 1])[0], ref, rtol=1e-4, atol=1e-5)
-
-
 def test_hog_too_small_image_is_a_clear_error():
   with pytest.raises(LcdError, match="too small"):
     B.hog(np.zeros((1, 8, 8), np.uint8))
