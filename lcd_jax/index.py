@@ -201,6 +201,29 @@ def _update_rows(chunk, block, start):
   return jax.lax.dynamic_update_slice(chunk, block, (start,) + (0,) * (chunk.ndim - 1))
 
 
+def _sync_chunks(dev: list, synced: int, n: int, chunk: int, capacity, upload, update) -> None:
+  """Brings the device chunks `dev` (entries ending with their capacity) up to the first `n` rows
+  of a host copy whose first `synced` rows they hold. A chunk of unchanged shape gets the changed
+  rows as one power-of-two block (few compiles) via `update(entry, host_row, size, start_in_chunk)`,
+  taken from the host copy so that a block reaching back over unchanged rows rewrites them
+  unchanged; a new or grown chunk is uploaded whole via `upload(host_row, capacity)`."""
+  if synced == n:
+    return
+  for j in range(synced // chunk, -(-n // chunk)):
+    base = j * chunk
+    in_chunk = min(n, base + chunk) - base
+    cap = capacity(in_chunk)
+    if j < len(dev) and dev[j][-1] == cap:
+      lo = max(synced - base, 0)
+      size = min(cap, max(8, _next_pow2(in_chunk - lo)))
+      start = min(lo, cap - size)
+      dev[j] = update(dev[j], base + start, size, start)
+    elif j < len(dev):
+      dev[j] = upload(base, cap)
+    else:
+      dev.append(upload(base, cap))
+
+
 def device_mesh():
   """A 1-D mesh over all devices (pass it as `mesh=` to shard an index's rows over them)."""
   return jax.make_mesh((jax.device_count(),), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
@@ -306,33 +329,16 @@ class ExactIndex:
 
   def _sync(self) -> None:
     """Brings the device chunks up to the host copy (only rows added since the last search move)."""
-    if self._synced == self._n:
-      return
-    c = self.chunk
-    first = self._synced // c
-    for j in range(first, -(-self._n // c)):
-      base = j * c
-      in_chunk = min(self._n, base + c) - base
-      cap = self._chunk_capacity(in_chunk)
-      if j < len(self._dev) and self._dev[j][2] == cap:
-        # Same shape: overwrite the changed rows with a power-of-two block (few compiles), taken
-        # from the host copy so that a block reaching back over unchanged rows rewrites them unchanged.
-        lo = max(self._synced - base, 0)
-        size = min(cap, max(8, _next_pow2(in_chunk - lo)))
-        start = min(lo, cap - size)
-        blk, sc = self._host_block(base + start, size)
-        rows_d, scale_d, _ = self._dev[j]
-        rows_d = _update_rows(rows_d, blk, start)
-        if sc is not None:
-          scale_d = _update_rows(scale_d, sc, start)
-        self._dev[j] = (rows_d, scale_d, cap)
-      else:
-        blk, sc = self._host_block(base, cap)
-        entry = (self._put(blk), None if sc is None else self._put(sc), cap)
-        if j < len(self._dev):
-          self._dev[j] = entry
-        else:
-          self._dev.append(entry)
+    def upload(base, cap):
+      blk, sc = self._host_block(base, cap)
+      return (self._put(blk), None if sc is None else self._put(sc), cap)
+
+    def update(entry, row, size, start):
+      blk, sc = self._host_block(row, size)
+      rows_d, scale_d, cap = entry
+      return (_update_rows(rows_d, blk, start), scale_d if sc is None else _update_rows(scale_d, sc, start), cap)
+
+    _sync_chunks(self._dev, self._synced, self._n, self.chunk, self._chunk_capacity, upload, update)
     self._synced = self._n
 
   def search(self, q_MxD, k: int, max_id=None):
@@ -673,24 +679,10 @@ class HammingIndex:
 
   def _sync(self) -> None:
     """Brings the device code chunks up to the host copy (only the columns that changed move)."""
-    if self._synced == self._n:
-      return
-    c = self.chunk
-    for j in range(self._synced // c, -(-self._n // c)):
-      base = j * c
-      in_chunk = min(self._n, base + c) - base
-      cap = self._capacity(in_chunk)
-      if j < len(self._dev) and self._dev[j][1] == cap:
-        lo = max(self._synced - base, 0)
-        size = min(cap, max(8, _next_pow2(in_chunk - lo)))
-        start = min(lo, cap - size)
-        self._dev[j] = (_update_cols(self._dev[j][0], self._host_block(base + start, size), start), cap)
-      else:
-        entry = (jax.device_put(self._host_block(base, cap)), cap)
-        if j < len(self._dev):
-          self._dev[j] = entry
-        else:
-          self._dev.append(entry)
+    _sync_chunks(self._dev, self._synced, self._n, self.chunk, self._capacity,
+                 upload=lambda base, cap: (jax.device_put(self._host_block(base, cap)), cap),
+                 update=lambda entry, row, size, start: (
+                     _update_cols(entry[0], self._host_block(row, size), start), entry[1]))
     self._synced = self._n
 
   def _shortlist(self, qc: np.ndarray, max_ids: np.ndarray, short: int) -> np.ndarray:
