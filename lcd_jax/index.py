@@ -201,6 +201,18 @@ def _update_rows(chunk, block, start):
   return jax.lax.dynamic_update_slice(chunk, block, (start,) + (0,) * (chunk.ndim - 1))
 
 
+def _search_inputs(index, q_MxD, k, max_id):
+  """Checked (k, queries (M, D), per-query max ids) of a search, with the index's device chunks
+  synced; max ids None when there is nothing to search (no queries or an empty index)."""
+  k = _check_k(k)
+  q = _as_rows(q_MxD, index.dim, "index.search")
+  if len(q) == 0 or index._n == 0:
+    return k, q, None
+  max_ids = _max_ids(max_id, len(q), index._n)
+  index._sync()
+  return k, q, max_ids
+
+
 def _sync_chunks(dev: list, synced: int, n: int, chunk: int, capacity, upload, update) -> None:
   """Brings the device chunks `dev` (entries ending with their capacity) up to the first `n` rows
   of a host copy whose first `synced` rows they hold. A chunk of unchanged shape gets the changed
@@ -343,13 +355,10 @@ class ExactIndex:
 
   def search(self, q_MxD, k: int, max_id=None):
     """(scores (M, k) float32 descending, ids (M, k) int64); id -1 / score -inf where fewer than k qualify."""
-    k = _check_k(k)
-    q = _as_rows(q_MxD, self.dim, "index.search")
+    k, q, max_ids = _search_inputs(self, q_MxD, k, max_id)
+    if max_ids is None:
+      return _empty_result(len(q), k)
     m = len(q)
-    if m == 0 or self._n == 0:
-      return _empty_result(m, k)
-    max_ids = _max_ids(max_id, m, self._n)
-    self._sync()
     fn = _chunk_fn(k, self.mesh, self._scale is not None)
     out_s, out_i = [], []
     for q0 in range(0, m, _QUERY_BLOCK):
@@ -713,13 +722,10 @@ class HammingIndex:
   def search(self, q_MxD, k: int, max_id=None):
     """(scores (M, k) float32 descending, ids (M, k) int64), re-ranked from a Hamming shortlist of
     max(shortlist, k) rows; id -1 / score -inf where fewer than k qualify (or reach the shortlist)."""
-    k = _check_k(k)
-    q = _as_rows(q_MxD, self.dim, "index.search")
+    k, q, max_ids = _search_inputs(self, q_MxD, k, max_id)
+    if max_ids is None:
+      return _empty_result(len(q), k)
     m = len(q)
-    if m == 0 or self._n == 0:
-      return _empty_result(m, k)
-    max_ids = _max_ids(max_id, m, self._n)
-    self._sync()
     cand = self._shortlist(sign_codes(q, self._proj), max_ids, max(self.shortlist, k))
     ok = cand >= 0
     rows = self._rows[np.where(ok, cand, 0)]                        # (M, S, D)
