@@ -47,6 +47,7 @@ from lcd_jax.errors import LcdError, require
 
 DTYPES = ("float32", "float16", "int8")
 BACKENDS = ("exact", "faiss", "hamming")
+_MIN_DEFAULT_CHUNK = 4096   # fewest rows per chunk by default
 _MIN_CHUNK = 256          # smallest device chunk (the tail chunk grows by doubling up to `chunk`)
 _CHUNK_BYTES = 16 << 20   # default chunk: about 16 MB of stored rows
 _QUERY_BLOCK = 256        # queries scored together; scores need query_block x chunk x 4 bytes
@@ -57,10 +58,12 @@ def _next_pow2(n: int) -> int:
 
 
 def default_chunk(dim: int, dtype: str = "float32") -> int:
-  """Rows per device chunk: a power of two near 16 MB of stored rows (at least 256)."""
+  """Rows per device chunk: a power of two near 16 MB of stored rows, and at least 4096 rows (wide
+  rows, e.g. the detector's 2,520-D Data(H): one jitted call per 4,096 key frames, not per 1,024;
+  each call costs ~0.2 ms of dispatch)."""
   itemsize = np.dtype(dtype).itemsize
   rows = _CHUNK_BYTES // max(1, dim * itemsize)
-  return max(_MIN_CHUNK, 1 << (int(rows).bit_length() - 1))
+  return max(_MIN_DEFAULT_CHUNK, 1 << (int(rows).bit_length() - 1))
 
 
 def _check_dim(dim) -> int:
@@ -165,7 +168,14 @@ def _merge(best_s, best_i, cand_s, cand_i, k: int):
 
 
 def _search_chunk(q_MxD, rows_CxD, scale_C, row0, n_valid, max_id_M, best_s, best_i, *, k: int):
+  """The running top-k (best_s, best_i) merged with this chunk's; the chunk's own when best_s is None
+  (the first chunk: no empty top-k to upload)."""
   cand_s, cand_i = _local_topk(q_MxD, rows_CxD, scale_C, row0, n_valid, max_id_M, k)
+  if best_s is None:
+    if cand_s.shape[1] < k:   # a chunk of fewer than k rows
+      pad = ((0, 0), (0, k - cand_s.shape[1]))
+      return jnp.pad(cand_s, pad, constant_values=-jnp.inf), jnp.pad(cand_i, pad, constant_values=-1)
+    return cand_s, cand_i
   return _merge(best_s, best_i, cand_s, cand_i, k)
 
 
@@ -368,10 +378,14 @@ class ExactIndex:
       if bucket != mq:
         qb = np.concatenate([qb, np.zeros((bucket - mq, self.dim), np.float32)])
         mb = np.concatenate([mb, np.full(bucket - mq, -1, np.int64)])
-      # One transfer of the query block and the empty top-k (no per-array uploads or fills).
-      qd, md, best_s, best_i, n = jax.device_put(
-          (qb, mb.astype(np.int32), np.full((bucket, k), -np.inf, np.float32), np.full((bucket, k), -1, np.int32),
-           np.int32(self._n)), self._replicated)
+      if self.mesh is None:
+        # Host arrays straight into the jitted call (a device_put of them cost ~0.4 ms per search).
+        qd, md, best_s, best_i, n = qb, mb.astype(np.int32), None, None, np.int32(self._n)
+      else:
+        # One transfer of the query block and the empty top-k (no per-array uploads or fills).
+        qd, md, best_s, best_i, n = jax.device_put(
+            (qb, mb.astype(np.int32), np.full((bucket, k), -np.inf, np.float32),
+             np.full((bucket, k), -1, np.int32), np.int32(self._n)), self._replicated)
       for j, (rows_d, scale_d, _) in enumerate(self._dev):
         if j * self.chunk > int(mb.max()):
           break  # every id in the rest is past every query's max_id
@@ -380,7 +394,10 @@ class ExactIndex:
           best_s, best_i = fn(qd, rows_d, row0, n, md, best_s, best_i)
         else:
           best_s, best_i = fn(qd, rows_d, scale_d, row0, n, md, best_s, best_i)
-      s, i = jax.device_get((best_s, best_i))
+      if best_s is None:   # no chunk holds an eligible id
+        s, i = np.full((bucket, k), -np.inf, np.float32), np.full((bucket, k), -1, np.int32)
+      else:
+        s, i = jax.device_get((best_s, best_i))
       out_s.append(s[:mq])
       out_i.append(i[:mq])
     s, i = np.concatenate(out_s), np.concatenate(out_i).astype(np.int64)
@@ -526,13 +543,13 @@ def sign_codes(z_NxD: np.ndarray, proj_DxB: np.ndarray) -> np.ndarray:
 
 
 def _popcount_sum(words):
-  """Sum of the set bits of a list of same-shape uint32 arrays, as int32 (< 2**15 bits in all).
+  """Sum of the set bits of a list of same-shape uint32 arrays, as int32.
 
   Bit-parallel ("SWAR"): 2-bit and 4-bit counts per word, words added in pairs as 4-bit counts
-  (<= 8), then as byte counts (<= 16 per pair, up to 15 pairs per byte), and one horizontal sum at
-  the end; measured 1.15x (whole search) to 1.7x (coarse scan alone) faster than summing
-  `lax.population_count` per word (AVX2 has no vector popcount: LLVM sums the bytes of every word
-  separately)."""
+  (<= 8), then as byte counts, and per group of <= 6 words one multiply that sums the four byte
+  counts (each <= 48, so the sum <= 192 fits the top byte); measured 1.15x (whole search) to 1.7x
+  (coarse scan alone) faster than summing `lax.population_count` per word (AVX2 has no vector
+  popcount: LLVM sums the bytes of every word separately)."""
   u = lambda c: jnp.uint32(c)
 
   def two_bit(v):
@@ -540,14 +557,13 @@ def _popcount_sum(words):
     return (v & u(0x33333333)) + ((v >> 2) & u(0x33333333))
 
   total = None
-  for a in range(0, len(words), 30):           # <= 15 pairs: byte counts stay <= 240
+  for a in range(0, len(words), 6):
     acc = None
-    for i in range(a, min(a + 30, len(words)), 2):
+    for i in range(a, min(a + 6, len(words)), 2):
       n = two_bit(words[i]) if i + 1 == len(words) else two_bit(words[i]) + two_bit(words[i + 1])
       n = (n & u(0x0F0F0F0F)) + ((n >> 4) & u(0x0F0F0F0F))
       acc = n if acc is None else acc + n
-    acc = (acc & u(0x00FF00FF)) + ((acc >> 8) & u(0x00FF00FF))
-    part = ((acc & u(0xFFFF)) + (acc >> 16)).astype(jnp.int32)
+    part = ((acc * u(0x01010101)) >> 24).astype(jnp.int32)
     total = part if total is None else total + part
   return total
 
@@ -571,8 +587,9 @@ def _hamming_chunk(qc, codes_WxC, row0, n_valid, max_id, best_s, best_i, *, shor
   or max_id get -(bits + 1)) into the running shortlist, in two steps: the `probe` groups of `group`
   consecutive rows with the nearest minimum distance over the first `coarse_words` words, then the
   full distance of those groups' rows. With coarse_words = all words and probe >= short this is
-  exactly the `short` nearest rows (up to ties): a row among them lies in a group whose minimum is
-  at least as near. No (Q, C) array is kept in memory."""
+  exactly the `short` nearest rows (up to ties) when probe > short: a row among them lies in a group
+  whose minimum is at least as near, and one more group may be the one holding the eligibility
+  boundary. No (Q, C) array is kept in memory."""
   nq, c = qc.shape[0], codes_WxC.shape[1]
   far = jnp.int32(32 * codes_WxC.shape[0] + 1)
 
@@ -582,8 +599,11 @@ def _hamming_chunk(qc, codes_WxC, row0, n_valid, max_id, best_s, best_i, *, shor
 
   local = jnp.arange(c, dtype=jnp.int32)
   if c % group == 0 and c // group >= probe:
+    # The mask goes on the group minima, not on every distance (that cost a third of the search):
+    # a group whose first row is eligible keeps its minimum, at most one per query also holds
+    # ineligible rows (its minimum may come from one), and those are masked in the second step.
     coarse = _hamming(qc[:, :coarse_words], codes_WxC[:coarse_words])
-    gmin = masked(coarse, local[None, :]).reshape(nq, c // group, group).min(axis=2)
+    gmin = masked(coarse.reshape(nq, c // group, group).min(axis=2), local[None, ::group])
     _, g = _topk_by_groups(-gmin.astype(jnp.float32), jnp.arange(c // group, dtype=jnp.int32), probe)
     rows = (g[:, :, None] * group + jnp.arange(group, dtype=jnp.int32)).reshape(nq, probe * group)
     d = masked(_hamming_groups(qc, codes_WxC, g, group).reshape(nq, probe * group), rows)

@@ -116,11 +116,12 @@ def test_state_round_trip(dtype, tmp_path):
 
 def test_compiles_once_per_k_and_query_bucket_not_per_size():
   idx = ExactIndex(D, chunk=64, mesh=None)
-  idx.add(_unit(64))
+  idx.add(_unit(128))
   q = _unit(3, seed=11)
-  idx.search(q, 2)
+  idx.search(q, 2)                                    # two chunks: the first-chunk and the merging call
   fn = index_mod._chunk_fn(2, None, False)
   size = fn._cache_size()
+  assert size <= 2
   for n in (64, 200, 64):                             # grow by full chunks: same chunk shape
     idx.add(_unit(n, seed=n))
     idx.search(q, 2)
@@ -214,7 +215,7 @@ def test_hamming_shortlist_is_the_nearest_in_hamming_distance():
   """The shortlist holds exactly the rows nearest in Hamming distance (two-step selection, chunks)."""
   from lcd_jax.index import HammingIndex, sign_codes
   db, q = _unit(3000, seed=16), _unit(5, seed=17)
-  idx = HammingIndex(D, bits=64, coarse_bits=64, shortlist=20, probe=20, chunk=1024)   # 3 chunks, 32 groups each
+  idx = HammingIndex(D, bits=64, coarse_bits=64, shortlist=20, probe=21, chunk=1024)   # 3 chunks, 32 groups each
   idx.add(db)
   idx._sync()
   mx = np.array([2999, 2999, 1500, 40, 10])
