@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 
+import jax
 import orbax.checkpoint as ocp
 
 from lcd_jax.errors import LcdError
@@ -39,6 +40,19 @@ def latest_step(workdir: str) -> int | None:
   return max(steps) if steps else None
 
 
+def _on_this_topology(abstract_state):
+  """Leaves without a sharding get the first local device's: a checkpoint written on several
+  devices (e.g. a data-parallel run, whose state is replicated) then restores in a process with
+  fewer, instead of orbax refusing the other topology."""
+  one = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+  def leaf(a):
+    if isinstance(a, jax.ShapeDtypeStruct) and a.sharding is None:
+      return jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=one)
+    return a
+  return jax.tree.map(leaf, abstract_state)
+
+
 def restore(mngr: ocp.CheckpointManager, abstract_state, step: int | None = None):
   """Restores `step` (default: latest) into the structure of `abstract_state`
   (from `jax.eval_shape`). Raises LcdError naming the directory when the
@@ -48,7 +62,7 @@ def restore(mngr: ocp.CheckpointManager, abstract_state, step: int | None = None
   if step is None:
     raise LcdError(f"{mngr.directory}: no checkpoint; train first with `lcd train --workdir ...`")
   try:
-    return mngr.restore(step, args=ocp.args.StandardRestore(abstract_state))
+    return mngr.restore(step, args=ocp.args.StandardRestore(_on_this_topology(abstract_state)))
   except Exception as e:  # orbax raises many types for corrupt / mismatched data
     msg = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
     raise LcdError(f"{where}: checkpoint is corrupt or does not match config.json ({msg}); "

@@ -38,3 +38,22 @@ def maybe_initialize_distributed(environ=None) -> bool:
     raise LcdError(f"LCD_DISTRIBUTED=1: jax.distributed.initialize failed ({e}); set LCD_COORDINATOR=host:port, "
                    "LCD_NUM_PROCESSES and LCD_PROCESS_ID, or run under a cluster manager JAX detects") from None
   return True
+
+
+def use_every_core(divides: int | None = None, environ=None) -> int:
+  """One XLA CPU device per core, set before the backend starts, so that data-parallel code
+  (`lcd_jax.api.data_parallel`, the autoencoder's `shard_map` train step) uses the whole CPU: XLA
+  runs the fast path's loops on one thread per device. With `divides`, the count is the largest
+  that divides it (a batch split evenly). An explicit device count in XLA_FLAGS is left alone, and
+  the flag only concerns the CPU platform (a GPU machine is unaffected). Returns the count set (0:
+  none set)."""
+  env = os.environ if environ is None else environ
+  flags = env.get("XLA_FLAGS", "")
+  cores = os.cpu_count() or 1
+  if "xla_force_host_platform_device_count" in flags or cores < 2:
+    return 0
+  n = cores if divides is None else max(d for d in range(1, cores + 1) if int(divides) % d == 0)
+  if n < 2:
+    return 0
+  env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+  return n

@@ -1,5 +1,6 @@
 """Data parallelism on 4 (fake CPU) devices: one autoencoder train step over the train loop's
-`data_mesh()` equals the same step on 1 device, for the plain and the fast model; ExactIndex
+`data_mesh()` equals the same step on 1 device, for the plain and the fast model, both as one
+partitioned jit and as the loop's `shard_map` step; ExactIndex
 search sharded over the 4 devices equals brute force; the LCD_DISTRIBUTED start-up hook.
 
 Each check runs in a subprocess, because the device count is fixed when JAX starts."""
@@ -58,6 +59,9 @@ for impl in ("plain", "fast"):
   rep, split = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
   b4 = jax.device_put(batch, split)
   s4, m4 = step(jax.device_put(state, rep), b4, key)
+  dp = loop.make_step(task, module, config, mesh)   # the autoencoder's loss is a mean: shard_map
+  assert dp is not step and task.EXAMPLE_MEAN_LOSS
+  sdp, mdp = dp(jax.device_put(state, rep), b4, key)
   one = jax.devices()[0]
   s1, m1 = step(jax.device_put(state, one), jax.device_put(batch, one), key)
 
@@ -65,7 +69,13 @@ for impl in ("plain", "fast"):
   diff = max(float(np.abs(a - b).max() / (np.abs(b).max() + 1e-12))
              for a, b in zip(jax.tree.leaves(p4), jax.tree.leaves(p1)))
   moved = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(params)))
+  pdp = jax.device_get(sdp.params)
+  diff_dp = max(float(np.abs(a - b).max() / (np.abs(b).max() + 1e-12))
+                for a, b in zip(jax.tree.leaves(pdp), jax.tree.leaves(p1)))
   out[impl] = {"param_rel_diff": diff, "loss4": float(m4["loss"]), "loss1": float(m1["loss"]), "moved": moved,
+               "dp_param_rel_diff": diff_dp, "dp_loss": float(mdp["loss"]),
+               "dp_grad_norm": float(mdp["grad_norm"]), "grad_norm1": float(m1["grad_norm"]),
+               "dp_state_replicated": bool(jax.tree.leaves(sdp.params)[0].sharding.is_fully_replicated),
                "batch_devices": len(b4["image"].sharding.device_set),
                "state_devices": len(jax.tree.leaves(s4.params)[0].sharding.device_set),
                "state_replicated": bool(jax.tree.leaves(s4.params)[0].sharding.is_fully_replicated)}
@@ -80,6 +90,10 @@ def test_one_train_step_on_4_devices_equals_1_device():
     assert r["moved"] > 0, f"{impl}: the step did not change the parameters"
     assert abs(r["loss4"] - r["loss1"]) <= 1e-5 * max(1.0, abs(r["loss1"])), (impl, r)
     assert r["param_rel_diff"] < 1e-5, (impl, r)
+    # shard_map data parallelism (each device its 2 images, pmean of the gradients): the same step.
+    assert abs(r["dp_loss"] - r["loss1"]) <= 1e-5 * max(1.0, abs(r["loss1"])), (impl, r)
+    assert abs(r["dp_grad_norm"] - r["grad_norm1"]) <= 1e-4 * r["grad_norm1"], (impl, r)
+    assert r["dp_param_rel_diff"] < 1e-5 and r["dp_state_replicated"], (impl, r)
 
 
 SEARCH = r"""
@@ -182,3 +196,51 @@ def test_data_parallel_encode_on_4_devices_equals_1_device():
   for impl, r in out.items():
     assert r["shards"] == [2, 2, 2, 2], (impl, r)   # each device encoded its quarter
     assert r["diff"] < 1e-5, (impl, r)
+
+
+FOUR_DEVICE_RUN = r"""
+import json, sys
+import jax
+from lcd_jax.train import loop
+from tests.conftest import tiny_ae_config
+assert jax.device_count() == 4
+config = tiny_ae_config(sys.argv[1])
+res = loop.train_and_evaluate(config, sys.argv[2], stop_at_step=int(sys.argv[3]), progress=False)
+print(json.dumps({"step": res.summary["step"]}))
+"""
+
+
+def test_checkpoint_of_a_4_device_run_resumes_on_1_device(tiny_npz, tmp_path):
+  """The autoencoder's data-parallel (shard_map) run on 4 devices, stopped at step 3, resumes in
+  this 1-device process (orbax would refuse the other topology) and ends where a 1-device run does."""
+  import chex
+  import jax
+  from lcd_jax.train import loop
+  from tests.conftest import tiny_ae_config
+  if jax.device_count() != 1:
+    pytest.skip("needs a 1-device test process")
+  workdir = str(tmp_path / "split")
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+  proc = subprocess.run([sys.executable, "-c", FOUR_DEVICE_RUN, tiny_npz, workdir, "3"], cwd=REPO, env=env,
+                        capture_output=True, text=True, timeout=240)
+  assert proc.returncode == 0, proc.stderr[-4000:]
+  assert json.loads(proc.stdout.strip().splitlines()[-1])["step"] == 3
+  config = tiny_ae_config(tiny_npz)
+  resumed = loop.train_and_evaluate(config, workdir, progress=False)
+  full = loop.train_and_evaluate(config, str(tmp_path / "full"), progress=False)
+  assert resumed.summary["step"] == 6
+  chex.assert_trees_all_close(resumed.params, full.params, rtol=1e-5, atol=1e-6)
+
+
+def test_use_every_core_splits_the_batch_evenly(monkeypatch):
+  from lcd_jax.distributed import use_every_core
+  monkeypatch.setattr(os, "cpu_count", lambda: 6)
+  env = {}
+  assert use_every_core(environ=env) == 6 and env["XLA_FLAGS"] == "--xla_force_host_platform_device_count=6"
+  env = {"XLA_FLAGS": "--xla_cpu_foo=1"}
+  assert use_every_core(divides=32, environ=env) == 4                # 32 images: 4 devices, not 6
+  assert env["XLA_FLAGS"] == "--xla_cpu_foo=1 --xla_force_host_platform_device_count=4"
+  assert use_every_core(divides=30, environ={}) == 6
+  assert use_every_core(divides=7, environ={}) == 0                  # only 1 divides 7: nothing set
+  env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=3"}
+  assert use_every_core(environ=env) == 0 and env["XLA_FLAGS"].endswith("=3")   # an explicit count stays

@@ -162,28 +162,41 @@ def encode(ctx: Context) -> dict:
 
 
 def train_step(ctx: Context) -> dict:
-  """One autoencoder step (MSE reconstruction, Adam) on a batch of 32, lcd_jax vs PyTorch."""
+  """One autoencoder step (MSE reconstruction, Adam) on a batch of 32, lcd_jax vs PyTorch: the
+  step `lcd train` runs (with several devices, each takes its share of the batch: shard_map),
+  and the same step on one device."""
   import jax
   import ml_collections
   import optax
+  from jax.sharding import NamedSharding, PartitionSpec as P
   from lcd_jax.train import autoencoder
+  from lcd_jax.train.loop import data_mesh, make_step
   from lcd_jax.train.state import TrainState
   from lcd_jax.train.step import jit_train_step
   module, variables = ctx.model()
   images = _images(TRAIN_BATCH, seed=1)
   cfg = ml_collections.ConfigDict({"loss": "mse", "augment": {"enabled": False}})
-  step = jit_train_step(autoencoder.loss_fn(module, cfg))
-  holder = {"state": TrainState.create(apply_fn=module.apply, params=variables["params"], tx=optax.adam(1e-3))}
+  mesh = data_mesh()
   rng = jax.random.key(0)
-  batch = {"image": jax.device_put(images)}
 
-  def run_jax():
-    holder["state"], metrics = step(holder["state"], batch, rng)
-    metrics["loss"].block_until_ready()
+  def runner(step, state_sharding, batch_sharding):
+    holder = {"state": jax.device_put(
+        TrainState.create(apply_fn=module.apply, params=variables["params"], tx=optax.adam(1e-3)), state_sharding)}
+    batch = {"image": jax.device_put(images, batch_sharding)}
 
-  run_jax()
-  fns = {"lcd_jax": run_jax}
-  out = {"batch_size": TRAIN_BATCH, "image_size": list(IMAGE_SIZE), "optimizer": "adam(1e-3)", "loss": "mse"}
+    def run():
+      holder["state"], metrics = step(holder["state"], batch, rng)
+      metrics["loss"].block_until_ready()
+    run()
+    return run
+
+  fns = {"lcd_jax": runner(make_step(autoencoder, module, cfg, mesh), NamedSharding(mesh, P()),
+                           NamedSharding(mesh, P("data")))}
+  if mesh.devices.size > 1:
+    one = jax.devices()[0]
+    fns["one_device"] = runner(jit_train_step(autoencoder.loss_fn(module, cfg)), one, one)
+  out = {"batch_size": TRAIN_BATCH, "image_size": list(IMAGE_SIZE), "optimizer": "adam(1e-3)", "loss": "mse",
+         "devices": int(mesh.devices.size)}
   torch = _torch_or_none(ctx, "train_step")
   if torch is not None:
     from lcd_jax.bench import torch_reference
@@ -201,6 +214,8 @@ def train_step(ctx: Context) -> dict:
     fns["reference"] = run_ref
   t = _alternate(fns, ctx.repeats(7, 3), per_round=ctx.repeats(2, 1))
   out["images_per_s"] = TRAIN_BATCH / t["lcd_jax"]
+  if "one_device" in t:
+    out["one_device_images_per_s"] = TRAIN_BATCH / t["one_device"]
   if "reference" in t:
     out["reference_images_per_s"] = TRAIN_BATCH / t["reference"]
     out["ratio"] = out["images_per_s"] / out["reference_images_per_s"]

@@ -26,16 +26,8 @@ def add_arguments(p):
                       "(default: all of encode, train_step, search, render, storage, detector)")
 
 
-def use_every_core() -> None:
-  """One XLA CPU device per core (before the backend starts), so that data-parallel figures use the
-  whole CPU as PyTorch's thread pool does; an explicit XLA_FLAGS device count is left alone."""
-  import os
-  flags = os.environ.get("XLA_FLAGS", "")
-  if "xla_force_host_platform_device_count" not in flags and (os.cpu_count() or 1) > 1:
-    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count()}".strip()
-
-
 def run(args) -> int:
+  from lcd_jax.distributed import use_every_core
   use_every_core()
   from lcd_jax.bench import bench
   sections = bench.SECTIONS

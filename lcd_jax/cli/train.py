@@ -19,8 +19,12 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-  from lcd_jax.train.loop import train_and_evaluate
   config = load_config(args.config, args.overrides)
+  from lcd_jax.train import tasks
+  if getattr(tasks.get(config.task), "EXAMPLE_MEAN_LOSS", False):
+    from lcd_jax.distributed import use_every_core
+    use_every_core(divides=int(config.batch_size))   # the loop then splits batches over the cores
+  from lcd_jax.train.loop import train_and_evaluate
   result = train_and_evaluate(config, args.workdir, stop_at_step=args.stop_at_step)
   print(json.dumps(result.summary, indent=2))
   return 0

@@ -15,6 +15,11 @@ from lcd_jax.errors import LcdError
 from lcd_jax.io_utils import save_figure
 
 
+# The loss is a mean over equally weighted examples: with several devices the loop splits each batch
+# over them (`step.data_parallel_train_step`).
+EXAMPLE_MEAN_LOSS = True
+
+
 def to_model_input(images_BxHxW: jax.Array) -> jax.Array:
   """uint8 (or float in [0, 1]) grey images -> float32 (B, H, W, 1) in [0, 1]."""
   x = jnp.asarray(images_BxHxW)

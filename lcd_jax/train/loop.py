@@ -25,7 +25,7 @@ from lcd_jax.errors import LcdError, require
 from lcd_jax.io_utils import atomic_write_json, atomic_write_text
 from lcd_jax.train import tasks
 from lcd_jax.train.state import TrainState, learning_rate_schedule, make_optimizer
-from lcd_jax.train.step import jit_train_step
+from lcd_jax.train.step import jit_data_parallel_train_step, jit_train_step
 
 
 @dataclasses.dataclass
@@ -38,6 +38,16 @@ class TrainResult:
 def data_mesh() -> jax.sharding.Mesh:
   # Auto axes: XLA propagates the batch sharding; the model code stays sharding-agnostic.
   return jax.make_mesh((jax.device_count(),), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
+
+
+def make_step(task, module, config, mesh):
+  """The jitted step: `shard_map` data parallelism (each device its share of the batch) for a task
+  whose loss is a mean over examples (`EXAMPLE_MEAN_LOSS`) when there are several devices, else
+  one jitted step that XLA partitions along the batch sharding."""
+  loss = task.loss_fn(module, config)
+  if mesh.devices.size > 1 and getattr(task, "EXAMPLE_MEAN_LOSS", False):
+    return jit_data_parallel_train_step(loss, mesh)
+  return jit_train_step(loss)
 
 
 def run_once_options() -> dict:
@@ -118,7 +128,7 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
   metrics_path = os.path.join(workdir, "metrics.jsonl")
   _rewind_metrics(metrics_path, start)
 
-  step_fn = jit_train_step(task.loss_fn(module, config))
+  step_fn = make_step(task, module, config, mesh)
   schedule = learning_rate_schedule(config)
   end = int(config.num_steps) if stop_at_step is None else min(int(config.num_steps), int(stop_at_step))
   bar = tqdm(total=int(config.num_steps), initial=start, desc=f"train {config.task}", unit="step",

@@ -7,6 +7,9 @@
   loss_fn(module, config) -> fn(params, batch, rng) -> (loss, metrics)
   get_batch(data, config, step) -> dict of numpy arrays   # deterministic in (seed, step)
   finish(module, params, config, data, workdir) -> dict   # pictures, quick evaluation
+
+and optionally EXAMPLE_MEAN_LOSS = True when the loss is a mean over equally weighted examples
+(the loop then splits batches over several devices with `shard_map`, see `step.py`).
 """
 
 from __future__ import annotations
