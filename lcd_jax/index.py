@@ -542,6 +542,16 @@ def sign_codes(z_NxD: np.ndarray, proj_DxB: np.ndarray) -> np.ndarray:
   return np.ascontiguousarray(packed).view("<u4")
 
 
+@jax.jit
+def _sign_codes_device(z_NxD, proj_DxB):
+  """`sign_codes` in XLA (for queries): numpy's matrix product would wake OpenBLAS's threads,
+  whose spinning after the call slowed the Hamming scan that follows by ~20%. Bit j of word w is
+  projection 32 w + j, as np.packbits(bitorder="little") viewed as little-endian uint32 gives."""
+  bits = (jnp.dot(z_NxD, proj_DxB, precision=jax.lax.Precision.HIGHEST) > 0).astype(jnp.uint32)
+  bits = bits.reshape(bits.shape[0], -1, 32) << jnp.arange(32, dtype=jnp.uint32)
+  return jnp.sum(bits, axis=2, dtype=jnp.uint32)     # distinct powers of two: the sum is the OR
+
+
 def _popcount_sum(words):
   """Sum of the set bits of a list of same-shape uint32 arrays, as int32.
 
@@ -613,6 +623,10 @@ def _hamming_chunk(qc, codes_WxC, row0, n_valid, max_id, best_s, best_i, *, shor
     d = masked(_hamming(qc, codes_WxC), local[None, :])
     cand_s, j = jax.lax.top_k(-d.astype(jnp.float32), min(short, c))
     cand_i = row0 + local[j]
+  if best_s is None:   # the first chunk: its own shortlist (padded to `short`), no merge
+    pad = ((0, 0), (0, short - cand_s.shape[1]))
+    return (jnp.pad(cand_s, pad, constant_values=-jnp.inf), jnp.pad(cand_i, pad, constant_values=-1)) if pad[1][1] \
+        else (cand_s, cand_i)
   return _merge(best_s, best_i, cand_s, cand_i, short)
 
 
@@ -646,7 +660,7 @@ class HammingIndex:
 
   backend = "hamming"
 
-  def __init__(self, dim: int, *, bits: int = 256, coarse_bits: int | None = None, shortlist: int = 128,
+  def __init__(self, dim: int, *, bits: int = 256, coarse_bits: int | None = None, shortlist: int = 64,
                probe: int = 64, seed: int = 0, chunk: int | None = None):
     self.dim = _check_dim(dim)
     require(isinstance(bits, (int, np.integer)) and bits >= 32 and bits % 32 == 0,
@@ -726,13 +740,14 @@ class HammingIndex:
       if bucket != mq:
         qb = np.concatenate([qb, np.zeros((bucket - mq, qb.shape[1]), np.uint32)])
         mb = np.concatenate([mb, np.full(bucket - mq, -1, np.int64)])
-      qd, md, best_s, best_i, n = jax.device_put(
-          (qb, mb.astype(np.int32), np.full((bucket, short), -np.inf, np.float32),
-           np.full((bucket, short), -1, np.int32), np.int32(self._n)), jax.devices()[0])
+      # Host arrays straight into the jitted calls; the first chunk starts the running shortlist.
+      qd, md, best_s, best_i, n = qb, mb.astype(np.int32), None, None, np.int32(self._n)
       for j, (codes_d, _) in enumerate(self._dev):
         if j * self.chunk > int(mb.max()):
           break
         best_s, best_i = fn(qd, codes_d, np.int32(j * self.chunk), n, md, best_s, best_i)
+      if best_s is None:   # no chunk holds an eligible id
+        best_s, best_i = np.full((bucket, short), -np.inf, np.float32), np.full((bucket, short), -1, np.int32)
       s, i = jax.device_get((best_s, best_i))
       i = i[:mq].astype(np.int64)
       i[s[:mq] < -self.bits] = -1      # masked rows (and never-filled slots)
@@ -746,10 +761,10 @@ class HammingIndex:
     if max_ids is None:
       return _empty_result(len(q), k)
     m = len(q)
-    cand = self._shortlist(sign_codes(q, self._proj), max_ids, max(self.shortlist, k))
+    cand = self._shortlist(np.asarray(_sign_codes_device(q, self._proj)), max_ids, max(self.shortlist, k))
     ok = cand >= 0
     rows = self._rows[np.where(ok, cand, 0)]                        # (M, S, D)
-    s = np.matmul(rows, q[:, :, None])[..., 0]
+    s = np.einsum("msd,md->ms", rows, q)       # numpy's own loop: no BLAS threads (see _sign_codes_device)
     s[~ok] = -np.inf
     order = np.argsort(-s, axis=1, kind="stable")[:, :k]
     scores = np.take_along_axis(s, order, axis=1).astype(np.float32)

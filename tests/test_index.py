@@ -284,3 +284,10 @@ def test_bit_parallel_popcount_sum():
     np.testing.assert_array_equal(np.asarray(got), want)
     assert got.dtype == jnp.int32
 
+
+
+def test_query_sign_codes_in_xla_equal_numpy():
+  from lcd_jax.index import _sign_codes_device, sign_codes, sign_projection
+  proj = sign_projection(D, 96, seed=3)
+  z = _unit(300, seed=31)
+  np.testing.assert_array_equal(np.asarray(_sign_codes_device(z, proj)), sign_codes(z, proj))
