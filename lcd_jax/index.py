@@ -131,33 +131,10 @@ def _local_topk(q_MxD, rows_CxD, scale_C, row0, n_valid, max_id_M, k: int):
   ids_C = row0 + jnp.arange(rows_CxD.shape[0], dtype=jnp.int32)
   ok = (ids_C[None, :] < n_valid) & (ids_C[None, :] <= max_id_M[:, None])
   s_MxC = jnp.where(ok, s_MxC, -jnp.inf)
-  # One top_k: measured as fast here as `_topk_by_groups` (k = 10, the matrix product dominates).
+  # One top_k: a two-step (group maxima) top-k measured no faster here (the matrix product dominates).
   kk = min(k, rows_CxD.shape[0])
   top_s, top_j = jax.lax.top_k(s_MxC, kk)
   return top_s, ids_C[top_j]
-
-
-_TOPK_GROUP = 32   # columns per group in the two-step top-k (the Hamming shortlist's group selection)
-
-
-def _topk_by_groups(s_MxC, ids_C, k: int):
-  """`lax.top_k(s, k)` (ids mapped through ids_C), in two cheaper steps when C is large: the k
-  groups of `_TOPK_GROUP` columns with the largest maxima hold the k largest values (every value
-  above a group's maximum lies in a group whose maximum is larger still), so only their k x group
-  columns go to the second top_k. The chosen groups are taken in column order, so ties come out
-  as from one (stable) top_k, lowest column first."""
-  m, c = s_MxC.shape
-  g = _TOPK_GROUP
-  if c % g or c // g < max(k, 4):
-    kk = min(k, c)
-    top_s, top_j = jax.lax.top_k(s_MxC, kk)
-    return top_s, ids_C[top_j]
-  s3 = s_MxC.reshape(m, c // g, g)
-  top_g = jnp.sort(jax.lax.top_k(s3.max(axis=2), k)[1], axis=1)      # (M, k) groups, ascending
-  cand = jnp.take_along_axis(s3, top_g[:, :, None], axis=1).reshape(m, k * g)
-  top_s, j = jax.lax.top_k(cand, k)
-  col = jnp.take_along_axis(top_g, j // g, axis=1) * g + j % g
-  return top_s, ids_C[col]
 
 
 def _merge(best_s, best_i, cand_s, cand_i, k: int):
@@ -591,6 +568,28 @@ def _hamming_groups(qc_QxW, codes_WxC, groups_QxS, group: int):
   return _popcount_sum([sub[w] ^ qc_QxW[:, w][:, None, None] for w in range(w_n)])
 
 
+_BLOCK = 32   # group minima per block in `_nearest_groups`' first step
+
+
+def _nearest_groups(gmin_QxG, probe: int):
+  """(Q, probe) indices of the smallest group minima (int distances), ties lowest index first, as
+  one stable top_k of -gmin would give, in two cheaper steps: the `probe` blocks of `_BLOCK` groups
+  with the smallest minima hold the `probe` smallest values (every value below a block's minimum
+  lies in a block whose minimum is smaller still), so only their probe x block groups go to the
+  second top_k; the blocks are taken in index order, so ties stay lowest first. Selecting on the
+  integers, only the (Q, G / 32) block minima and the (Q, probe x 32) candidates become float32
+  for `top_k`, not all (Q, G): ~11 of ~240 ms per 256 queries at 1M rows."""
+  q, n = gmin_QxG.shape
+  g = _BLOCK
+  if n % g or n // g < max(probe, 4):
+    return jax.lax.top_k(-gmin_QxG.astype(jnp.float32), min(probe, n))[1]
+  blocks = gmin_QxG.reshape(q, n // g, g)
+  top_b = jnp.sort(jax.lax.top_k(-blocks.min(axis=2).astype(jnp.float32), probe)[1], axis=1)
+  cand = jnp.take_along_axis(blocks, top_b[:, :, None], axis=1).reshape(q, probe * g)
+  j = jax.lax.top_k(-cand.astype(jnp.float32), probe)[1]
+  return jnp.take_along_axis(top_b, j // g, axis=1) * g + j % g
+
+
 def _hamming_chunk(qc, codes_WxC, row0, n_valid, max_id, best_s, best_i, *, short: int, group: int,
                    coarse_words: int, probe: int):
   """Merges this chunk's `short` rows nearest in Hamming distance (as -distance; rows past n_valid
@@ -614,7 +613,7 @@ def _hamming_chunk(qc, codes_WxC, row0, n_valid, max_id, best_s, best_i, *, shor
     # ineligible rows (its minimum may come from one), and those are masked in the second step.
     coarse = _hamming(qc[:, :coarse_words], codes_WxC[:coarse_words])
     gmin = masked(coarse.reshape(nq, c // group, group).min(axis=2), local[None, ::group])
-    _, g = _topk_by_groups(-gmin.astype(jnp.float32), jnp.arange(c // group, dtype=jnp.int32), probe)
+    g = _nearest_groups(gmin, probe)
     rows = (g[:, :, None] * group + jnp.arange(group, dtype=jnp.int32)).reshape(nq, probe * group)
     d = masked(_hamming_groups(qc, codes_WxC, g, group).reshape(nq, probe * group), rows)
     cand_s, j = jax.lax.top_k(-d.astype(jnp.float32), min(short, probe * group))

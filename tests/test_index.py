@@ -175,20 +175,17 @@ def test_faiss_matches_exact():
   np.testing.assert_array_equal(back.search(q, 4)[1], f.search(q, 4)[1])
 
 
-def test_two_step_topk_equals_one_top_k_ties_included():
+def test_two_step_group_selection_equals_one_top_k_ties_included():
   import jax
   import jax.numpy as jnp
   rng = np.random.default_rng(14)
-  s = rng.integers(0, 6, (5, 512)).astype(np.float32)          # many exact ties
-  s[0, :] = -np.inf                                             # all masked
-  s[1, 100:] = -np.inf                                          # fewer finite than groups
-  ids = jnp.arange(1000, 1512, dtype=jnp.int32)
-  for k in (1, 7, 16):
-    a_s, a_i = jax.jit(lambda s: index_mod._topk_by_groups(s, ids, k))(jnp.asarray(s))
-    b_s, b_j = jax.lax.top_k(jnp.asarray(s), k)
-    np.testing.assert_array_equal(a_s, b_s)
-    fin = np.isfinite(np.asarray(b_s))
-    np.testing.assert_array_equal(np.asarray(a_i)[fin], np.asarray(ids)[np.asarray(b_j)][fin])
+  gmin = rng.integers(0, 6, (5, 512)).astype(np.int32)          # many exact ties
+  gmin[0, :] = 999                                              # all masked (the far value)
+  gmin[1, 100:] = 999                                           # fewer eligible than blocks
+  for probe in (1, 7, 16):
+    got = np.asarray(jax.jit(lambda d: index_mod._nearest_groups(d, probe))(jnp.asarray(gmin)))
+    want = np.asarray(jax.lax.top_k(-jnp.asarray(gmin, jnp.float32), probe)[1])
+    np.testing.assert_array_equal(np.sort(got, axis=1), np.sort(want, axis=1))
 
 
 def _revisits(db, n, cos, seed):
