@@ -138,6 +138,13 @@ def _local_topk(q_MxD, rows_CxD, scale_C, row0, n_valid, max_id_M, k: int):
 
 
 def _merge(best_s, best_i, cand_s, cand_i, k: int):
+  """The running top-k (best_s, best_i) merged with a chunk's candidates; for the first chunk
+  (best_s None: no empty top-k to upload) the candidates themselves, padded to k columns."""
+  if best_s is None:
+    pad = ((0, 0), (0, k - cand_s.shape[1]))
+    if not pad[1][1]:
+      return cand_s, cand_i
+    return jnp.pad(cand_s, pad, constant_values=-jnp.inf), jnp.pad(cand_i, pad, constant_values=-1)
   s = jnp.concatenate([best_s, cand_s], axis=1)
   i = jnp.concatenate([best_i, cand_i], axis=1)
   top_s, j = jax.lax.top_k(s, k)
@@ -145,14 +152,7 @@ def _merge(best_s, best_i, cand_s, cand_i, k: int):
 
 
 def _search_chunk(q_MxD, rows_CxD, scale_C, row0, n_valid, max_id_M, best_s, best_i, *, k: int):
-  """The running top-k (best_s, best_i) merged with this chunk's; the chunk's own when best_s is None
-  (the first chunk: no empty top-k to upload)."""
   cand_s, cand_i = _local_topk(q_MxD, rows_CxD, scale_C, row0, n_valid, max_id_M, k)
-  if best_s is None:
-    if cand_s.shape[1] < k:   # a chunk of fewer than k rows
-      pad = ((0, 0), (0, k - cand_s.shape[1]))
-      return jnp.pad(cand_s, pad, constant_values=-jnp.inf), jnp.pad(cand_i, pad, constant_values=-1)
-    return cand_s, cand_i
   return _merge(best_s, best_i, cand_s, cand_i, k)
 
 
@@ -371,10 +371,7 @@ class ExactIndex:
           best_s, best_i = fn(qd, rows_d, row0, n, md, best_s, best_i)
         else:
           best_s, best_i = fn(qd, rows_d, scale_d, row0, n, md, best_s, best_i)
-      if best_s is None:   # no chunk holds an eligible id
-        s, i = np.full((bucket, k), -np.inf, np.float32), np.full((bucket, k), -1, np.int32)
-      else:
-        s, i = jax.device_get((best_s, best_i))
+      s, i = _empty_result(bucket, k) if best_s is None else jax.device_get((best_s, best_i))  # None: nothing eligible
       out_s.append(s[:mq])
       out_i.append(i[:mq])
     s, i = np.concatenate(out_s), np.concatenate(out_i).astype(np.int64)
@@ -595,10 +592,9 @@ def _hamming_chunk(qc, codes_WxC, row0, n_valid, max_id, best_s, best_i, *, shor
   """Merges this chunk's `short` rows nearest in Hamming distance (as -distance; rows past n_valid
   or max_id get -(bits + 1)) into the running shortlist, in two steps: the `probe` groups of `group`
   consecutive rows with the nearest minimum distance over the first `coarse_words` words, then the
-  full distance of those groups' rows. With coarse_words = all words and probe >= short this is
-  exactly the `short` nearest rows (up to ties) when probe > short: a row among them lies in a group
-  whose minimum is at least as near, and one more group may be the one holding the eligibility
-  boundary. No (Q, C) array is kept in memory."""
+  full distance of those groups' rows. With coarse_words = all words and probe > short this is
+  exactly the `short` nearest rows (up to ties): a row among them lies in a group whose minimum is
+  at least as near, and one more group may be the one holding the eligibility boundary. No (Q, C) array is kept in memory."""
   nq, c = qc.shape[0], codes_WxC.shape[1]
   far = jnp.int32(32 * codes_WxC.shape[0] + 1)
 
@@ -622,10 +618,6 @@ def _hamming_chunk(qc, codes_WxC, row0, n_valid, max_id, best_s, best_i, *, shor
     d = masked(_hamming(qc, codes_WxC), local[None, :])
     cand_s, j = jax.lax.top_k(-d.astype(jnp.float32), min(short, c))
     cand_i = row0 + local[j]
-  if best_s is None:   # the first chunk: its own shortlist (padded to `short`), no merge
-    pad = ((0, 0), (0, short - cand_s.shape[1]))
-    return (jnp.pad(cand_s, pad, constant_values=-jnp.inf), jnp.pad(cand_i, pad, constant_values=-1)) if pad[1][1] \
-        else (cand_s, cand_i)
   return _merge(best_s, best_i, cand_s, cand_i, short)
 
 
@@ -745,9 +737,7 @@ class HammingIndex:
         if j * self.chunk > int(mb.max()):
           break
         best_s, best_i = fn(qd, codes_d, np.int32(j * self.chunk), n, md, best_s, best_i)
-      if best_s is None:   # no chunk holds an eligible id
-        best_s, best_i = np.full((bucket, short), -np.inf, np.float32), np.full((bucket, short), -1, np.int32)
-      s, i = jax.device_get((best_s, best_i))
+      s, i = _empty_result(bucket, short) if best_s is None else jax.device_get((best_s, best_i))
       i = i[:mq].astype(np.int64)
       i[s[:mq] < -self.bits] = -1      # masked rows (and never-filled slots)
       out.append(i)

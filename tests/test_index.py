@@ -245,6 +245,8 @@ def test_hamming_index_recall_exact_scores_and_max_id():
   s2, i2 = idx.search(q[:3], 4, max_id=np.array([0, 5, 3999]))  # bounds hold; small windows are exact
   assert i2[0, 0] == 0 and (i2[0, 1:] == -1).all() and np.isneginf(s2[0, 1:]).all()
   np.testing.assert_array_equal(i2[1], _brute(db, q[1:2], 4, max_id=5)[1][0])
+  s3, i3 = idx.search(q[:2], 3, max_id=-1)                     # nothing eligible
+  assert (i3 == -1).all() and np.isneginf(s3).all()
   rq = _unit(64, d=d, seed=20)                                 # unrelated queries: approximate
   ri = idx.search(rq, 1)[1][:, 0]
   assert np.mean(ri == _brute(db, rq, 1)[1][:, 0]) >= 0.3

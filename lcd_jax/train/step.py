@@ -19,6 +19,11 @@ def train_step(state: TrainState, batch: dict, rng: jax.Array, *, loss_fn: LossF
   that a resumed run draws the same randomness as an uninterrupted one."""
   rng = jax.random.fold_in(rng, state.step)
   (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, rng)
+  return _update(state, loss, aux, grads)
+
+
+def _update(state: TrainState, loss, aux: dict, grads):
+  """The optimiser update and the step's metrics."""
   new_state = state.apply_gradients(grads=grads)
   metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads),
              "param_norm": optax.tree.norm(new_state.params), **aux}
@@ -54,10 +59,7 @@ def data_parallel_train_step(state: TrainState, batch: dict, rng: jax.Array, *, 
   # check_vma=False: the fast path's custom VJPs return gradients without the varying-axis type.
   loss, aux, grads = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(axis)), out_specs=P(),
                                    check_vma=False)(state.params, batch)
-  new_state = state.apply_gradients(grads=grads)
-  metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads),
-             "param_norm": optax.tree.norm(new_state.params), **aux}
-  return new_state, metrics
+  return _update(state, loss, aux, grads)
 
 
 def jit_data_parallel_train_step(loss_fn: LossFn, mesh):
