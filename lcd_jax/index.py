@@ -76,8 +76,10 @@ def _as_rows(x, dim: int, what: str) -> np.ndarray:
   if x.ndim == 1 and x.shape[0] == dim:
     x = x[None]
   require(x.ndim == 2 and x.shape[1] == dim, f"{what}: expected shape (N, {dim}), got {x.shape}")
-  require(np.issubdtype(x.dtype, np.number) and not np.iscomplexobj(x),
-          f"{what}: expected real numbers, got dtype {x.dtype}")
+  # dtype.kind, not np.issubdtype, and the message formatted only on failure: this runs on every
+  # single-query search (formatting a dtype alone costs ~15 us).
+  if x.dtype.kind not in "iuf":
+    raise LcdError(f"{what}: expected real numbers, got dtype {x.dtype}")
   x = np.ascontiguousarray(x, np.float32)
   require(bool(np.isfinite(x).all()), f"{what}: contains NaN or inf; check the encoder output")
   return x
@@ -87,6 +89,8 @@ def _max_ids(max_id, m: int, n: int) -> np.ndarray:
   """max_id (None, int or (M,) ints) -> (M,) int64 bounded to n - 1."""
   if max_id is None:
     return np.full(m, n - 1, np.int64)
+  if isinstance(max_id, (int, np.integer)) and not isinstance(max_id, bool):   # the detector's case, fast
+    return np.full(m, min(int(max_id), n - 1), np.int64)
   a = np.asarray(max_id)
   require(a.ndim == 0 or a.shape == (m,), f"search max_id: pass one int or one per query ({m}), got shape {a.shape}")
   require(np.issubdtype(a.dtype, np.integer), f"search max_id: expected integers, got dtype {a.dtype}")
@@ -96,6 +100,12 @@ def _max_ids(max_id, m: int, n: int) -> np.ndarray:
 def _check_k(k) -> int:
   require(isinstance(k, (int, np.integer)) and int(k) >= 1, f"search k={k!r}: pass a positive integer")
   return int(k)
+
+
+def to_host(*arrays) -> tuple:
+  """Device arrays -> numpy, one `np.asarray` each: `jax.device_get` costs 60-90 us more per call
+  (a pytree walk and async copies), a tenth of a single query's search."""
+  return tuple(np.asarray(a) for a in arrays)
 
 
 def _empty_result(m: int, k: int):
@@ -286,10 +296,18 @@ class ExactIndex:
   def add(self, z_NxD) -> None:
     """Appends rows (ids len(self), len(self) + 1, ...)."""
     z = _as_rows(z_NxD, self.dim, "index.add")
-    if not len(z):
-      return
-    stored, scale = quantize(z, self.dtype)
-    n1 = self._n + len(z)
+    if len(z):
+      self.add_stored(*quantize(z, self.dtype))
+
+  def add_stored(self, stored_NxD: np.ndarray, scale_N: np.ndarray | None = None) -> None:
+    """Appends rows already in the storage dtype (and their int8 scales), bit for bit: what
+    `state()` holds, e.g. a saved map's Data(H)."""
+    stored = np.asarray(stored_NxD)
+    require(stored.ndim == 2 and stored.shape[1] == self.dim and stored.dtype == np.dtype(self.dtype),
+            f"index.add_stored: expected ({self.dim},)-wide {self.dtype} rows, got {stored.shape} {stored.dtype}")
+    require((scale_N is not None) == (self._scale is not None) and (scale_N is None or len(scale_N) == len(stored)),
+            f"index.add_stored: {self.dtype} rows need {'one scale per row' if self._scale is not None else 'no scales'}")
+    n1 = self._n + len(stored)
     if n1 > len(self._rows):
       cap = max(n1, 2 * len(self._rows), self._min_chunk)
       rows = np.zeros((cap, self.dim), self.dtype)
@@ -301,7 +319,7 @@ class ExactIndex:
         self._scale = sc
     self._rows[self._n:n1] = stored
     if self._scale is not None:
-      self._scale[self._n:n1] = scale
+      self._scale[self._n:n1] = scale_N
     self._n = n1
 
   # -- device side
@@ -371,7 +389,7 @@ class ExactIndex:
           best_s, best_i = fn(qd, rows_d, row0, n, md, best_s, best_i)
         else:
           best_s, best_i = fn(qd, rows_d, scale_d, row0, n, md, best_s, best_i)
-      s, i = _empty_result(bucket, k) if best_s is None else jax.device_get((best_s, best_i))  # None: nothing eligible
+      s, i = _empty_result(bucket, k) if best_s is None else to_host(best_s, best_i)  # None: nothing eligible
       out_s.append(s[:mq])
       out_i.append(i[:mq])
     s, i = np.concatenate(out_s), np.concatenate(out_i).astype(np.int64)
@@ -737,7 +755,7 @@ class HammingIndex:
         if j * self.chunk > int(mb.max()):
           break
         best_s, best_i = fn(qd, codes_d, np.int32(j * self.chunk), n, md, best_s, best_i)
-      s, i = _empty_result(bucket, short) if best_s is None else jax.device_get((best_s, best_i))
+      s, i = _empty_result(bucket, short) if best_s is None else to_host(best_s, best_i)
       i = i[:mq].astype(np.int64)
       i[s[:mq] < -self.bits] = -1      # masked rows (and never-filled slots)
       out.append(i)

@@ -49,7 +49,8 @@ def test_shrunken_bench_writes_every_key(monkeypatch, tmp_path):
   got = json.loads(path.read_text())
   enc, tr = got["encode"], got["train_step"]
   assert enc["images_per_s"] > 0 and enc["latency_ms"] > 0 and enc["batch_size"] == 8
-  assert got["bytes_per_frame"] == 4 * 5 * 40 + 4 * (16 // 8) * (40 // 8) * 5   # float32 descriptor + pre-LCA maps
+  # float32 descriptor + int8 pre-LCA maps (the detector's default Data(H)) and their scale
+  assert got["bytes_per_frame"] == 4 * 5 * 40 + (16 // 8) * (40 // 8) * 5 + 4
   assert got["detector"] == {"frames": 3, "uses_model": True}
   rows = got["search"]
   assert {(r["db_size"], r["backend"], r["queries"]) for r in rows} >= {
@@ -95,6 +96,6 @@ def test_cli_sections_and_json(tmp_path, capsys):
   out = tmp_path / "b.json"
   assert main(["bench", "--sections", "storage", "--json", str(out)]) == 0
   got = json.loads(out.read_text())
-  assert got["bytes_per_frame"] == 4 * 200 + 4 * 12 * 42 * 5
+  assert got["bytes_per_frame"] == 4 * 200 + 12 * 42 * 5 + 4
   assert main(["bench", "--sections", "nope"]) == 2
   assert "unknown nope" in capsys.readouterr().err

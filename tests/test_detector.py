@@ -277,6 +277,49 @@ def test_save_load_round_trip_resumes_identically(encoder, tmp_path):
   assert float(again.config.gamma) == 0.97
 
 
+def test_data_h_storage_dtype_and_maps_across_dtypes_and_versions(encoder, tmp_path):
+  """Data(H) is int8 by default and saved as such; a map resumes under another Data(H) dtype
+  (dequantised), and a version-1 map (float32 Data(H)) still loads."""
+  import json
+  rng = np.random.default_rng(5)
+  d_low, d_high = encoder.dims
+  lows, highs = _smooth_walk(rng, 30, d_low), _smooth_walk(rng, 30, d_high)
+  noisy = lambda z: np.stack([unit(v) for v in z + 0.02 * rng.standard_normal(z.shape)])
+  lows, highs = np.concatenate([lows, noisy(lows)]), np.concatenate([highs, noisy(highs)])
+  cfg = dict(exclude=5, alpha=0.9, beta=0.9, gamma=0.95, consistency=2)
+  expected = _stream(make(encoder, **cfg), lows, highs, 0, 60)
+  assert sum(d is not None for d in expected) > 10
+  det = make(encoder, **cfg)
+  assert det._high_index.dtype == "int8"
+  _stream(det, lows, highs, 0, 40)
+  path = str(tmp_path / "map.npz")
+  det.save(path)
+  with np.load(path) as z:
+    assert z["high"].dtype == np.int8 and z["high_scales"].shape == (det.n_keyframes,)
+  as_f32 = load_map(path, encoder, config_overrides={"data_h_dtype": "float32"})
+  assert as_f32._high_index.dtype == "float32"
+  assert _stream(as_f32, lows, highs, 40, 60) == expected[40:]
+  # A version-1 file: float32 Data(H), no scales.
+  f32 = make(encoder, data_h_dtype="float32", **cfg)
+  _stream(f32, lows, highs, 0, 40)
+  f32.save(path)
+  with np.load(path) as z:
+    arrays = {k: z[k] for k in z.files}
+  header = json.loads(str(arrays.pop("header")))
+  header["version"] = 1
+  header["config"].pop("data_h_dtype")
+  np.savez(path, header=np.array(json.dumps(header)), **arrays)
+  old = load_map(path, encoder)
+  assert old._high_index.dtype == "int8" and old.n_keyframes == f32.n_keyframes
+  assert _stream(old, lows, highs, 40, 60) == expected[40:]
+  from lcd_jax.index import quantize
+  arrays["high"] = quantize(arrays["high"], "int8")[0]              # int8 rows without their scales
+  header["version"] = 2
+  np.savez(path, header=np.array(json.dumps(header)), **arrays)
+  with pytest.raises(LcdError, match="no per-row scales"):
+    load_map(path, encoder)
+
+
 def test_save_during_warmup_keeps_the_held_back_frames(encoder, tmp_path):
   rng = np.random.default_rng(4)
   d_low, d_high = encoder.dims
@@ -338,6 +381,8 @@ def test_map_from_another_model_or_garbage_is_refused(encoder, tmp_path):
 def test_bad_config_is_one_line_error(encoder):
   with pytest.raises(LcdError, match="alpha"):
     make(encoder, alpha=1.5)
+  with pytest.raises(LcdError, match="data_h_dtype"):
+    make(encoder, data_h_dtype="int4")
   with pytest.raises(LcdError, match="exclusion"):
     make(encoder, exclude=0)
   with pytest.raises(LcdError, match="mask"):

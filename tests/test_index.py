@@ -114,6 +114,39 @@ def test_state_round_trip(dtype, tmp_path):
   assert len(back) == 203
 
 
+def test_add_stored_appends_saved_rows_bit_for_bit():
+  idx = ExactIndex(D, dtype="int8", chunk=64, mesh=None)
+  idx.add(_unit(100, seed=12))
+  st = idx.state()
+  back = ExactIndex(D, dtype="int8", chunk=64, mesh=None)
+  back.add_stored(st["vectors"][:60], st["scales"][:60])
+  back.add_stored(st["vectors"][60:], st["scales"][60:])
+  np.testing.assert_array_equal(back.state()["vectors"], st["vectors"])
+  np.testing.assert_array_equal(back.state()["scales"], st["scales"])
+  q = _unit(4, seed=13)
+  for a, b in zip(idx.search(q, 3), back.search(q, 3)):
+    np.testing.assert_array_equal(a, b)
+  with pytest.raises(LcdError, match="one scale per row"):
+    back.add_stored(st["vectors"][:2])
+  with pytest.raises(LcdError, match="int8 rows"):
+    back.add_stored(st["vectors"][:2].astype(np.float32), st["scales"][:2])
+  with pytest.raises(LcdError, match="no scales"):
+    ExactIndex(D, mesh=None).add_stored(np.zeros((2, D), np.float32), np.ones(2, np.float32))
+
+
+def test_query_dtype_and_max_id_checks():
+  idx = ExactIndex(D, mesh=None)
+  idx.add(_unit(5))
+  with pytest.raises(LcdError, match="real numbers, got dtype complex64"):
+    idx.search(_unit(1).astype(np.complex64), 1)
+  with pytest.raises(LcdError, match="real numbers"):
+    idx.search(np.ones((1, D), bool), 1)
+  with pytest.raises(LcdError, match="max_id: expected integers"):
+    idx.search(_unit(1), 1, max_id=True)
+  s, i = idx.search(_unit(1).astype(np.float64), 5, max_id=np.int64(2))   # float64 queries, numpy int bound
+  assert (i[0, :3] >= 0).all() and (i[0, :3] <= 2).all() and (i[0, 3:] == -1).all()
+
+
 def test_compiles_once_per_k_and_query_bucket_not_per_size():
   idx = ExactIndex(D, chunk=64, mesh=None)
   idx.add(_unit(128))

@@ -308,17 +308,19 @@ def render(ctx: Context) -> dict:
 
 
 def storage(ctx: Context) -> dict:
-  """Bytes per stored frame as the detector keeps them: the descriptor (Data(L), every frame)
-  and the high-dimensional feature (Data(H), key frames), float32."""
+  """Bytes per stored frame as the default detector keeps them: the descriptor (Data(L), every
+  frame, float32) and the high-dimensional feature (Data(H), key frames, `data_h_dtype`)."""
   import lcd_jax
+  from lcd_jax.detector.config import default_config
   module, variables = ctx.model()
   f = lcd_jax.features(module, variables, _images(1))
   d_low, d_high = int(f["low"].shape[1]), int(f["high"].shape[1])
-  low, high = 4 * d_low, 4 * d_high
+  dtype = str(default_config().data_h_dtype)
+  high_bytes = {"float32": 4 * d_high, "float16": 2 * d_high, "int8": d_high + 4}   # int8: + its scale
+  low, high = 4 * d_low, high_bytes[dtype]
   return {"bytes_per_frame": low + high,
           "bytes_per_frame_detail": {"descriptor": low, "high_feature": high, "descriptor_dim": d_low,
-                                     "high_dim": d_high, "dtype": "float32",
-                                     "high_feature_int8_index": d_high + 4, "high_feature_float16_index": 2 * d_high}}
+                                     "high_dim": d_high, "high_dtype": dtype, "high_feature_float32": 4 * d_high}}
 
 
 def detector(ctx: Context) -> dict:

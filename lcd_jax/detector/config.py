@@ -27,6 +27,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.center = "mean"            # mean: centre features on a mean feature (calibrate() or warm-up) | none
   c.center_frames = 50         # warm-up frames that give the mean when calibrate() was not called
   c.index = "exact"            # Data(H) / Data(L) search backend: exact | faiss | hamming (approximate)
+  c.data_h_dtype = "int8"      # Data(H) storage in the exact index: int8 (per-row scale; 1/4 of the memory,
+                               # ~2x faster search, scores within ~1e-3) | float16 | float32
 
   # Dynamic-object masking before encoding (seed 001's preprocessing).
   c.mask = "none"              # none | motion | segmenter:WORKDIR

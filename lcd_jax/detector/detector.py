@@ -132,6 +132,8 @@ def _check_config(c) -> None:
   require(c.keyframe_feature in ("low", "high"), f"detector keyframe_feature={c.keyframe_feature!r}: use low or high")
   require(c.data_h in ("high", "low"), f"detector data_h={c.data_h!r}: use high (seed 001) or low")
   require(c.center in ("mean", "none"), f"detector center={c.center!r}: use mean or none")
+  from lcd_jax.index import DTYPES
+  require(c.data_h_dtype in DTYPES, f"detector data_h_dtype={c.data_h_dtype!r}: use one of {', '.join(DTYPES)}")
   require(int(c.center_frames) >= 1, f"detector center_frames={c.center_frames}: use at least 1 frame")
   require(c.fill in masking.FILLS, f"detector fill={c.fill!r}: use one of {', '.join(masking.FILLS)}")
 
@@ -166,7 +168,8 @@ class LoopDetector:
     self._t = _Buffer(0, np.int64)                   # frame id of every frame
     self._kf = _Buffer(0, np.int64)                  # frame index of every key frame
     d_h = d_low if self.config.data_h == "low" else d_high
-    self._high_index = make_index(self.config.index, d_h)      # Data(H): key frames, id = key-frame number
+    storage = {"dtype": str(self.config.data_h_dtype)} if self.config.index == "exact" else {}
+    self._high_index = make_index(self.config.index, d_h, **storage)   # Data(H): key frames, id = key-frame number
     self._low_index = make_index(self.config.index, d_low) if self.config.mode == "single" else None
     self._images = []                                 # frames kept for geometric verification
     self._ref = None                                  # descriptor of the reference frame
@@ -366,7 +369,9 @@ class LoopDetector:
         found = self._ranges(high, max_frame)
         if found is not None:
           idx, n_ranges = found
-          s = self._low.view[idx] @ low
+          # numpy's own loop, not BLAS: OpenBLAS threads keep spinning after a call and slow
+          # the next frame's XLA encoding (see index._sign_codes_device).
+          s = np.einsum("nd,d->n", self._low.view[idx], low)
           b = int(np.argmax(s))
           match, score = int(idx[b]), float(s[b])
       else:

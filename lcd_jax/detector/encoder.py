@@ -10,6 +10,7 @@ import numpy as np
 from lcd_jax import api
 from lcd_jax.data import images as image_io
 from lcd_jax.errors import LcdError, require
+from lcd_jax.index import to_host
 
 
 class FeatureEncoder:
@@ -30,7 +31,8 @@ class FeatureEncoder:
       raise LcdError("LoopDetector model: pass lcd_jax.api.load(WORKDIR) or a (module, variables) pair")
     require(size is not None, "LoopDetector model: give (module, variables, (H, W)); the module has no input_size")
     require(hasattr(module, "features"), f"LoopDetector model: {type(module).__name__} has no features() method")
-    self.module, self.variables = module, variables
+    # On the device once: numpy parameters would be copied in on every one-frame call (~70 us).
+    self.module, self.variables = module, jax.device_put(variables)
     self.input_size = tuple(int(v) for v in size)
     self._fn = jax.jit(lambda v, x: api.features(module, v, x))
     self._dims = None
@@ -56,8 +58,9 @@ class FeatureEncoder:
   def one(self, image_HxW: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(low_D, high_F) of one grey frame (any size: resized to the model's input)."""
     x = image_io.resize(np.asarray(image_HxW, np.uint8), self.input_size)[None]
-    out = jax.device_get(self._fn(self.variables, x))   # one transfer of both
-    return np.asarray(out["low"][0], np.float32), np.asarray(out["high"][0], np.float32)
+    out = self._fn(self.variables, x)
+    low, high = to_host(out["low"], out["high"])
+    return np.array(low[0], np.float32), np.array(high[0], np.float32)
 
   def many(self, images_NxHxW: np.ndarray, batch_size: int = 128) -> tuple[np.ndarray, np.ndarray]:
     """(low_NxD, high_NxF), in fixed-size batches (the last padded) so it compiles once."""

@@ -4,7 +4,8 @@ One `.npz` file (no pickles): a JSON header (format, version, config, model
 fingerprint, streaming state) and the arrays: Data(L) descriptors and frame ids
 of every frame, key-frame indices and their Data(H) features, the reference
 descriptor, the frames kept for geometric verification and the motion masker's
-previous frame. Written with `lcd_jax.io_utils.atomic_save_npz` (temp file +
+previous frame. Data(H) is saved in the index's storage dtype (int8 rows with their
+scales by default, version 2; version 1 maps held float32 and still load). Written with `lcd_jax.io_utils.atomic_save_npz` (temp file +
 os.replace), so a crash during a save leaves the previous map intact.
 """
 
@@ -19,7 +20,8 @@ from lcd_jax import io_utils
 from lcd_jax.errors import LcdError, require
 
 FORMAT = "lcd_jax.detector_map"
-VERSION = 1
+VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 
 def save_map(detector, path: str) -> None:
@@ -38,9 +40,12 @@ def save_map(detector, path: str) -> None:
   }
   arrays = {
       "low": d._low.view, "t": d._t.view, "keyframes": d._kf.view,
-      "high": np.asarray(d._high_index.state()["vectors"], np.float32),
       "ref": np.zeros(0, np.float32) if d._ref is None else d._ref,
   }
+  high = d._high_index.state()
+  arrays["high"] = high["vectors"]
+  if "scales" in high:
+    arrays["high_scales"] = high["scales"]
   if d._mu is not None:
     arrays["mu_low"], arrays["mu_high"] = d._mu
   if d._pending:   # warm-up frames not yet in the map (raw features)
@@ -74,8 +79,8 @@ def _header(z, path: str) -> dict:
   except Exception:
     raise LcdError(f"{path}: not a detector map (no readable header); pass a file written by --save-map") from None
   require(header.get("format") == FORMAT, f"{path}: not a detector map (format {header.get('format')!r})")
-  require(header.get("version") == VERSION,
-          f"{path}: map format version {header.get('version')} is not {VERSION}; rebuild the map")
+  require(header.get("version") in READABLE_VERSIONS,
+          f"{path}: map format version {header.get('version')} is not one of {READABLE_VERSIONS}; rebuild the map")
   return header
 
 
@@ -113,7 +118,7 @@ def load_map(path: str, model, *, masker=None, config_overrides: dict | None = N
   det._t.extend(t)
   det._kf.extend(kf)
   if k:
-    det._high_index.add(high)
+    _restore_high(det._high_index, high, arrays.get("high_scales"), path)
   if det._low_index is not None and n:
     det._low_index.add(low)
   if "images" in arrays:
@@ -136,3 +141,15 @@ def load_map(path: str, model, *, masker=None, config_overrides: dict | None = N
   if "motion_prev" in arrays and isinstance(det.masker, MotionMasker):
     det.masker._prev = arrays["motion_prev"]
   return det
+
+
+def _restore_high(index, high: np.ndarray, scales, path: str) -> None:
+  """Data(H) back into the detector's index: bit for bit when the index stores the saved dtype,
+  else (a backend or dtype override on resume) from the dequantised float32 rows."""
+  from lcd_jax.index import ExactIndex, dequantize
+  require(high.dtype != np.int8 or (scales is not None and scales.shape == (len(high),)),
+          f"{path}: the map's int8 Data(H) has no per-row scales (corrupt file); rebuild the map")
+  if isinstance(index, ExactIndex) and high.dtype == np.dtype(index.dtype):
+    index.add_stored(high, scales)
+  else:
+    index.add(dequantize(high, scales))
