@@ -116,11 +116,12 @@ def test_same_outputs_and_gradients():
   _assert_grads_close(g_p, g_f)
 
 
-@pytest.mark.parametrize("activation,n,tile", [("leaky_relu", 21, 16)])
+@pytest.mark.parametrize("activation,n,tile", [("leaky_relu", 21, 8)])
 def test_features_for_every_activation_batch_and_tile(activation, n, tile):
-  """Descriptors do not depend on which of two tied elements is the switch."""
+  """Descriptors do not depend on which of two tied elements is the switch (features run with
+  the encoding tile: 21 images = two full tiles and a padded one)."""
   plain = DeconvNetAE(input_size=SIZE, impl="plain", activation=activation)
-  fast = plain.clone(impl="fast", tile=tile)
+  fast = plain.clone(impl="fast", tile=16, encode_tile=tile)
   x = _images(n, seed=n)
   v = _params(plain, seed=n)
   a = jax.jit(lambda v, x: plain.apply(v, x, method="features"))(v, x)

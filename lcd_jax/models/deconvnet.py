@@ -93,13 +93,15 @@ class Encoder(nn.Module):
   tile: int = 16       # fast path: images per batch tile
 
   @nn.compact
-  def __call__(self, x_BxHxWx1: jax.Array):
+  def __call__(self, x_BxHxWx1: jax.Array, tile: int | None = None):
+    """tile: the fast path's batch tile for this call (default `self.tile`; the same function)."""
     act = activation_fn(self.activation)
     if use_fast(self.impl, self.stages, x_BxHxWx1.shape[1:3]):
       convs = [ConvParams(co, ci, name=f"conv{n + 1}")()
                for n, (ci, co) in enumerate(fast_conv.conv_widths(self.stages, x_BxHxWx1.shape[-1]))]
       inter, tiles = fast_conv.tiled(
-          lambda x_b, _: fast_conv.encoder_tile(convs, self.stages, self.activation, x_b), self.tile, x_BxHxWx1)
+          lambda x_b, _: fast_conv.encoder_tile(convs, self.stages, self.activation, x_b), tile or self.tile,
+          x_BxHxWx1)
       switches = list(inter.pop("switches"))
       # The same switches, still in the fast path's per-tile layout: the fast decoder takes these
       # directly (transposing int8 switches to NHWC and back cost ~15% of a train step).
@@ -184,7 +186,8 @@ class DeconvNetAE(nn.Module):
   lca_dim: int = 40
   activation: str = "elu"  # the seed names none; ReLU units die in these 2-5 channel layers (measured)
   impl: str = "auto"       # auto | fast | plain: how the convs run (same parameters, same function)
-  tile: int = 16           # fast path: images per batch tile
+  tile: int = 16           # fast path: images per batch tile (training)
+  encode_tile: int = 8     # ... when only encoding (features / describe): 6% faster at 96x336, 2% slower to train
 
   def setup(self):
     factor = 2 ** len(self.stages)
@@ -201,7 +204,7 @@ class DeconvNetAE(nn.Module):
 
   def features(self, x_BxHxWx1: jax.Array) -> dict:
     """{"low": L2-normalised LCA code (B, C*K), "high": L2-normalised pre-LCA maps (B, h*w*C)}."""
-    code, enc = self.encoder(x_BxHxWx1)
+    code, enc = self.encoder(x_BxHxWx1, tile=self.encode_tile)
     b = code.shape[0]
     return {"low": l2_normalize(code.reshape(b, -1)), "high": l2_normalize(enc["pre_lca"].reshape(b, -1))}
 
