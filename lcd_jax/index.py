@@ -161,8 +161,20 @@ def _merge(best_s, best_i, cand_s, cand_i, k: int):
   return top_s, jnp.take_along_axis(i, j, axis=1)
 
 
-def _search_chunk(q_MxD, rows_CxD, scale_C, row0, n_valid, max_id_M, best_s, best_i, *, k: int):
-  cand_s, cand_i = _local_topk(q_MxD, rows_CxD, scale_C, row0, n_valid, max_id_M, k)
+def chunk_meta(row0: int, n_valid: int, max_ids_M: np.ndarray) -> np.ndarray:
+  """The small inputs of one chunk call as one int32 vector [row0, n_valid, max_id_0, ...]: each
+  host argument of a jitted call costs ~10-15 us to pass (a third of that for three)."""
+  meta = np.empty(len(max_ids_M) + 2, np.int32)
+  meta[0], meta[1], meta[2:] = row0, n_valid, max_ids_M
+  return meta
+
+
+def _unpack(meta):
+  return meta[0], meta[1], meta[2:]
+
+
+def _search_chunk(q_MxD, rows_CxD, scale_C, meta, best_s, best_i, *, k: int):
+  cand_s, cand_i = _local_topk(q_MxD, rows_CxD, scale_C, *_unpack(meta), k)
   return _merge(best_s, best_i, cand_s, cand_i, k)
 
 
@@ -172,11 +184,12 @@ def _chunk_fn(k: int, mesh, quantized: bool):
   if mesh is None:
     if quantized:
       return jax.jit(functools.partial(_search_chunk, k=k))
-    return jax.jit(lambda q, rows, row0, n, mx, bs, bi: _search_chunk(q, rows, None, row0, n, mx, bs, bi, k=k))
+    return jax.jit(lambda q, rows, meta, bs, bi: _search_chunk(q, rows, None, meta, bs, bi, k=k))
   axis = mesh.axis_names[0]
 
-  def local(q, rows, scale, row0, n, mx, bs, bi):
+  def local(q, rows, scale, meta, bs, bi):
     # Global id of this shard's first row: chunk start + shard number * shard rows.
+    row0, n, mx = _unpack(meta)
     r0 = row0 + jax.lax.axis_index(axis) * rows.shape[0]
     cs, ci = _local_topk(q, rows, scale, r0, n, mx, k)
     cs = jax.lax.all_gather(cs, axis, axis=1, tiled=True)   # (M, devices * k), same on every device
@@ -185,11 +198,11 @@ def _chunk_fn(k: int, mesh, quantized: bool):
 
   rep, split = P(), P(axis)
   if quantized:
-    fn = jax.shard_map(local, mesh=mesh, in_specs=(rep, split, split, rep, rep, rep, rep, rep),
+    fn = jax.shard_map(local, mesh=mesh, in_specs=(rep, split, split, rep, rep, rep),
                        out_specs=(rep, rep), check_vma=False)
     return jax.jit(fn)
-  fn = jax.shard_map(lambda q, rows, row0, n, mx, bs, bi: local(q, rows, None, row0, n, mx, bs, bi), mesh=mesh,
-                     in_specs=(rep, split, rep, rep, rep, rep, rep), out_specs=(rep, rep), check_vma=False)
+  fn = jax.shard_map(lambda q, rows, meta, bs, bi: local(q, rows, None, meta, bs, bi), mesh=mesh,
+                     in_specs=(rep, split, rep, rep, rep), out_specs=(rep, rep), check_vma=False)
   return jax.jit(fn)
 
 
@@ -375,20 +388,19 @@ class ExactIndex:
         mb = np.concatenate([mb, np.full(bucket - mq, -1, np.int64)])
       if self.mesh is None:
         # Host arrays straight into the jitted call (a device_put of them cost ~0.4 ms per search).
-        qd, md, best_s, best_i, n = qb, mb.astype(np.int32), None, None, np.int32(self._n)
+        qd, best_s, best_i = qb, None, None
       else:
         # One transfer of the query block and the empty top-k (no per-array uploads or fills).
-        qd, md, best_s, best_i, n = jax.device_put(
-            (qb, mb.astype(np.int32), np.full((bucket, k), -np.inf, np.float32),
-             np.full((bucket, k), -1, np.int32), np.int32(self._n)), self._replicated)
+        qd, best_s, best_i = jax.device_put(
+            (qb, np.full((bucket, k), -np.inf, np.float32), np.full((bucket, k), -1, np.int32)), self._replicated)
       for j, (rows_d, scale_d, _) in enumerate(self._dev):
         if j * self.chunk > int(mb.max()):
           break  # every id in the rest is past every query's max_id
-        row0 = np.int32(j * self.chunk)
+        meta = chunk_meta(j * self.chunk, self._n, mb)
         if scale_d is None:
-          best_s, best_i = fn(qd, rows_d, row0, n, md, best_s, best_i)
+          best_s, best_i = fn(qd, rows_d, meta, best_s, best_i)
         else:
-          best_s, best_i = fn(qd, rows_d, scale_d, row0, n, md, best_s, best_i)
+          best_s, best_i = fn(qd, rows_d, scale_d, meta, best_s, best_i)
       s, i = _empty_result(bucket, k) if best_s is None else to_host(best_s, best_i)  # None: nothing eligible
       out_s.append(s[:mq])
       out_i.append(i[:mq])
@@ -605,8 +617,8 @@ def _nearest_groups(gmin_QxG, probe: int):
   return jnp.take_along_axis(top_b, j // g, axis=1) * g + j % g
 
 
-def _hamming_chunk(qc, codes_WxC, row0, n_valid, max_id, best_s, best_i, *, short: int, group: int,
-                   coarse_words: int, probe: int):
+def _hamming_chunk(qc, codes_WxC, meta, best_s, best_i, *, short: int, group: int, coarse_words: int,
+                   probe: int):
   """Merges this chunk's `short` rows nearest in Hamming distance (as -distance; rows past n_valid
   or max_id get -(bits + 1)) into the running shortlist, in two steps: the `probe` groups of `group`
   consecutive rows with the nearest minimum distance over the first `coarse_words` words, then the
@@ -615,6 +627,7 @@ def _hamming_chunk(qc, codes_WxC, row0, n_valid, max_id, best_s, best_i, *, shor
   at least as near, and one more group may be the one holding the eligibility boundary. No (Q, C) array is kept in memory."""
   nq, c = qc.shape[0], codes_WxC.shape[1]
   far = jnp.int32(32 * codes_WxC.shape[0] + 1)
+  row0, n_valid, max_id = _unpack(meta)
 
   def masked(d, local):
     g = row0 + local
@@ -750,11 +763,11 @@ class HammingIndex:
         qb = np.concatenate([qb, np.zeros((bucket - mq, qb.shape[1]), np.uint32)])
         mb = np.concatenate([mb, np.full(bucket - mq, -1, np.int64)])
       # Host arrays straight into the jitted calls; the first chunk starts the running shortlist.
-      qd, md, best_s, best_i, n = qb, mb.astype(np.int32), None, None, np.int32(self._n)
+      best_s, best_i = None, None
       for j, (codes_d, _) in enumerate(self._dev):
         if j * self.chunk > int(mb.max()):
           break
-        best_s, best_i = fn(qd, codes_d, np.int32(j * self.chunk), n, md, best_s, best_i)
+        best_s, best_i = fn(qb, codes_d, chunk_meta(j * self.chunk, self._n, mb), best_s, best_i)
       s, i = _empty_result(bucket, short) if best_s is None else to_host(best_s, best_i)
       i = i[:mq].astype(np.int64)
       i[s[:mq] < -self.bits] = -1      # masked rows (and never-filled slots)

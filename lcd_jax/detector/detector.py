@@ -348,14 +348,16 @@ class LoopDetector:
       return None
     k = min(int(self.config.top_k), n_ok)
     scores, ids = self._high_index.search(high[None], k, max_id=n_ok - 1)
-    scores, ids = np.asarray(scores)[0], np.asarray(ids)[0]
-    sel = ids[(ids >= 0) & (ids < n_ok) & (scores >= float(self.config.alpha))]
-    if len(sel) == 0:
+    alpha = float(self.config.alpha)
+    sel = [j for j, s in zip(ids[0].tolist(), scores[0].tolist()) if 0 <= j < n_ok and s >= alpha]
+    if not sel:
       return None
-    m = int(self.config.range_margin)
-    ends = np.r_[kf[1:] - 1, self._low.n - 1]
-    parts = [np.arange(max(0, kf[i] - m), min(max_frame, ends[i] + m) + 1) for i in sel]
-    return np.unique(np.concatenate(parts)), len(sel)
+    # A handful of short ranges: Python sets beat numpy's per-call overhead here (~0.1 ms a frame).
+    m, frames = int(self.config.range_margin), set()
+    for i in sel:
+      end = int(kf[i + 1]) - 1 if i + 1 < len(kf) else self._low.n - 1
+      frames.update(range(max(0, int(kf[i]) - m), min(max_frame, end + m) + 1))
+    return np.array(sorted(frames), np.int64), len(sel)
 
   def _lookup(self, low, high, *, max_frame: int, query_t: int, image) -> Lookup:
     q = self._n_queries

@@ -147,18 +147,29 @@ def conv3x3(x_CxHxWxB: jax.Array, kernel_3x3xIxO: jax.Array, bias_O: jax.Array,
 def _conv_pool_scan(x_CxHxWxB, kernel_3x3xIxO, bias_O, act, n_acc):
   """conv3x3 + act + 2x2 switch pool in one pass per output channel, without the full-size output:
   the 4 window positions are 4 stride-2 convolutions, and as act is monotonic,
-  max_i act(a_i + b) = act(max_i a_i + b) (exactly), so one activation per pooled value."""
+  max_i act(a_i + b) = act(max_i a_i + b) (exactly), so one activation per pooled value.
+
+  The stride-2 taps are read from the padded input's four parity planes (rows and columns even /
+  odd, split once before the channel loop), so every tap is a contiguous slice: with one image
+  (B = 1, the online detector) a stride-2 slice of the innermost axis does not vectorise
+  (features of one 96x336 frame 1.70 -> 1.40 ms); batched, the same speed."""
   c_in, h, w = x_CxHxWxB.shape[:3]
   h2, w2 = h // 2, w // 2
   xp = _pad_hw(x_CxHxWxB)
+  planes = [[xp[:, a::2, b::2] for b in range(2)] for a in range(2)]   # [row parity][column parity]
   k_Ox3x3xI = jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2))
+
+  def tap(py, px, dy, dx, ci):
+    """xp[ci, py + dy + 2i, px + dx + 2j] over the pooled grid (i, j)."""
+    oy, ox = (py + dy) // 2, (px + dx) // 2
+    return planes[(py + dy) % 2][(px + dx) % 2][ci, oy:oy + h2, ox:ox + w2]
 
   def one_channel(_, kb):
     k_3x3xI, b = kb
     phases = []
     for py in range(2):
       for px in range(2):
-        terms = [k_3x3xI[dy, dx, ci] * xp[ci, py + dy:py + dy + 2 * h2:2, px + dx:px + dx + 2 * w2:2]
+        terms = [k_3x3xI[dy, dx, ci] * tap(py, px, dy, dx, ci)
                  for dy in range(3) for dx in range(3) for ci in range(c_in)]
         phases.append(_partial_sums(terms, n_acc))
     m = jnp.maximum(jnp.maximum(phases[0], phases[1]), jnp.maximum(phases[2], phases[3]))
