@@ -18,6 +18,8 @@ Fields (all similarities are cosines of L2-normalised features, in [-1, 1]):
   keyframe_feature low | high: the descriptor compared with beta
   center          mean: features centred on a mean feature (calibrate() or the first center_frames) | none
   index           exact | faiss | hamming (Data(H) and single-stage Data(L) search, lcd_jax.index)
+  data_h_dtype    int8 (default: per-row scale, a quarter of the memory, ~2x faster search, scores
+                  within ~1e-3) | float16 | float32: how the exact index stores Data(H)
   mask, fill      none | motion | segmenter:WORKDIR; masked pixels filled with mean | inpaint
   motion.*        motion-mask knobs (ego-motion model, residual threshold, working scale, ...)
   geometric.*     ORB + RANSAC verification (enabled, required, n_features, ratio, ...)
