@@ -161,7 +161,7 @@ def _merge(best_s, best_i, cand_s, cand_i, k: int):
   return top_s, jnp.take_along_axis(i, j, axis=1)
 
 
-def chunk_meta(row0: int, n_valid: int, max_ids_M: np.ndarray) -> np.ndarray:
+def _chunk_meta(row0: int, n_valid: int, max_ids_M: np.ndarray) -> np.ndarray:
   """The small inputs of one chunk call as one int32 vector [row0, n_valid, max_id_0, ...]: each
   host argument of a jitted call costs ~10-15 us to pass (a third of that for three)."""
   meta = np.empty(len(max_ids_M) + 2, np.int32)
@@ -396,7 +396,7 @@ class ExactIndex:
       for j, (rows_d, scale_d, _) in enumerate(self._dev):
         if j * self.chunk > int(mb.max()):
           break  # every id in the rest is past every query's max_id
-        meta = chunk_meta(j * self.chunk, self._n, mb)
+        meta = _chunk_meta(j * self.chunk, self._n, mb)
         if scale_d is None:
           best_s, best_i = fn(qd, rows_d, meta, best_s, best_i)
         else:
@@ -767,7 +767,7 @@ class HammingIndex:
       for j, (codes_d, _) in enumerate(self._dev):
         if j * self.chunk > int(mb.max()):
           break
-        best_s, best_i = fn(qb, codes_d, chunk_meta(j * self.chunk, self._n, mb), best_s, best_i)
+        best_s, best_i = fn(qb, codes_d, _chunk_meta(j * self.chunk, self._n, mb), best_s, best_i)
       s, i = _empty_result(bucket, short) if best_s is None else to_host(best_s, best_i)
       i = i[:mq].astype(np.int64)
       i[s[:mq] < -self.bits] = -1      # masked rows (and never-filled slots)

@@ -250,14 +250,23 @@ def _smooth_walk(rng, n, dim, k=6):
   return z / np.linalg.norm(z, axis=1, keepdims=True)
 
 
-def test_save_load_round_trip_resumes_identically(encoder, tmp_path):
-  rng = np.random.default_rng(3)
+# Thresholds for `_revisited_route`'s 60 frames.
+ROUTE_CFG = dict(exclude=5, alpha=0.9, beta=0.9, gamma=0.95, consistency=2)
+
+
+def _revisited_route(encoder, seed):
+  """(lows, highs): a smooth route of 30 frames, then frames 30.. drive frames 0.. again with a
+  little noise."""
+  rng = np.random.default_rng(seed)
   d_low, d_high = encoder.dims
-  # A smooth route; frames 30.. drive frames 0.. again with a little noise.
   lows, highs = _smooth_walk(rng, 30, d_low), _smooth_walk(rng, 30, d_high)
   noisy = lambda z: np.stack([unit(v) for v in z + 0.02 * rng.standard_normal(z.shape)])
-  lows, highs = np.concatenate([lows, noisy(lows)]), np.concatenate([highs, noisy(highs)])
-  cfg = dict(exclude=5, alpha=0.9, beta=0.9, gamma=0.95, consistency=2)
+  return np.concatenate([lows, noisy(lows)]), np.concatenate([highs, noisy(highs)])
+
+
+def test_save_load_round_trip_resumes_identically(encoder, tmp_path):
+  lows, highs = _revisited_route(encoder, 3)
+  cfg = ROUTE_CFG
   ref = make(encoder, **cfg)
   expected = _stream(ref, lows, highs, 0, 60)
   assert 10 < sum(d is not None for d in expected[30:]) and 5 < ref.n_keyframes < 30
@@ -281,12 +290,8 @@ def test_data_h_storage_dtype_and_maps_across_dtypes_and_versions(encoder, tmp_p
   """Data(H) is int8 by default and saved as such; a map resumes under another Data(H) dtype
   (dequantised), and a version-1 map (float32 Data(H)) still loads."""
   import json
-  rng = np.random.default_rng(5)
-  d_low, d_high = encoder.dims
-  lows, highs = _smooth_walk(rng, 30, d_low), _smooth_walk(rng, 30, d_high)
-  noisy = lambda z: np.stack([unit(v) for v in z + 0.02 * rng.standard_normal(z.shape)])
-  lows, highs = np.concatenate([lows, noisy(lows)]), np.concatenate([highs, noisy(highs)])
-  cfg = dict(exclude=5, alpha=0.9, beta=0.9, gamma=0.95, consistency=2)
+  lows, highs = _revisited_route(encoder, 5)
+  cfg = ROUTE_CFG
   expected = _stream(make(encoder, **cfg), lows, highs, 0, 60)
   assert sum(d is not None for d in expected) > 10
   det = make(encoder, **cfg)

@@ -5,8 +5,9 @@ fingerprint, streaming state) and the arrays: Data(L) descriptors and frame ids
 of every frame, key-frame indices and their Data(H) features, the reference
 descriptor, the frames kept for geometric verification and the motion masker's
 previous frame. Data(H) is saved in the index's storage dtype (int8 rows with their
-scales by default, version 2; version 1 maps held float32 and still load). Written with `lcd_jax.io_utils.atomic_save_npz` (temp file +
-os.replace), so a crash during a save leaves the previous map intact.
+scales by default: version 2; version 1 maps held float32 and still load). Written
+with `lcd_jax.io_utils.atomic_save_npz` (temp file + os.replace), so a crash during
+a save leaves the previous map intact.
 """
 
 from __future__ import annotations
