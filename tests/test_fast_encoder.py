@@ -116,7 +116,7 @@ def test_same_outputs_and_gradients():
   _assert_grads_close(g_p, g_f)
 
 
-@pytest.mark.parametrize("activation,n,tile", [("leaky_relu", 21, 8)])
+@pytest.mark.parametrize("activation,n,tile", [("leaky_relu", 21, 8), ("elu", 1, 8)])   # 1: the detector's one frame
 def test_features_for_every_activation_batch_and_tile(activation, n, tile):
   """Descriptors do not depend on which of two tied elements is the switch (features run with
   the encoding tile: 21 images = two full tiles and a padded one)."""
