@@ -152,7 +152,7 @@ def _conv_pool_scan(x_CxHxWxB, kernel_3x3xIxO, bias_O, act, n_acc):
   The stride-2 taps are read from the padded input's four parity planes (rows and columns even /
   odd, split once before the channel loop), so every tap is a contiguous slice: with one image
   (B = 1, the online detector) a stride-2 slice of the innermost axis does not vectorise
-  (features of one 96x336 frame 1.70 -> 1.40 ms); batched, the same speed."""
+  (features of one 96x336 frame 1.70 -> 1.32 ms); batched, the same speed."""
   c_in, h, w = x_CxHxWxB.shape[:3]
   h2, w2 = h // 2, w // 2
   xp = _pad_hw(x_CxHxWxB)
