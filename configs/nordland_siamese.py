@@ -61,6 +61,21 @@ after choosing: R@1 0.5485 (294 of 536 queries), AP 0.314, vs HOG 0.2743 (147), 
 2.00x, exactly at the goal with no margin (seed-to-seed spread on the slice is about
 +-0.015). The run takes 4.5 min (4 m 28 s wall, 4.2 min of it training) on this
 2-core machine shared with other work (load average 2.3-3.6 during the run); 7 ms / query.
+
+Learned whitening (session 5; same tuning slice: that recipe trained once with
+--config.tune_fraction=0.25, then linear maps fitted on the training frames' summer / winter
+pairs and scored post hoc; R@1 (AP)):
+  the recipe as it was ........................................ 0.733 (0.627), net alone 0.632
+  PCA whitening of the net part (256 dims, eigenvalues ^ -1/4) . fused 0.746-0.748, net alone 0.668-0.675
+  learned whitening of the net part (within-pair covariance ^ -1/2, shrink 0.3 / 1.0):
+    net alone 0.683 / 0.685; fused 0.750 / 0.737 (0.756 with weights 0.45 / 0.3 / 0.25)
+  learned whitening of HOG alone: 0.351 -> 0.586; of the pixels alone: 0.591 -> 0.618
+  net and HOG whitened 0.787; net and pixels 0.772; all three (shrink 1.0, weights unchanged)
+    0.785 (0.678); other shrinks (0.3-3), weights and 256 / 512 kept dimensions: 0.776-0.789
+So now: all three parts whitened, one rule for every part (shrink 1.0, fusion weights as
+before): model.whiten = "pairs". Fitted inside the run (train/siamese.py after_training;
+training itself is bit-identical, the same loss at every step): tuning slice R@1 0.785
+(AP 0.677) = 2.24x HOG.
 """
 
 import os
@@ -84,6 +99,8 @@ def get_config() -> ml_collections.ConfigDict:
   c.model.pixel_window = 4                  # (local mean over 4 x 4 removed)
   c.model.hog_weight = 0.3                  # ... and HOG: squared distance 0.35 net + 0.35 pix + 0.3 HOG
   c.model.tta_shifts = (-1, 0, 1)           # describe: embeddings averaged over 1-pixel horizontal shifts
+  c.model.whiten = "pairs"                  # each of the three parts whitened by a map fitted on the training
+  c.model.whiten_shrink = 1.0               # pairs after training (models/whitening.py)
   c.loss = "triplet"
   c.mining = "semi_hard"
   c.margin = 0.3

@@ -43,6 +43,9 @@ def get_config() -> ml_collections.ConfigDict:
   c.model.pixel_in_loss = False             # pixel_weight > 0: train on the fused distance too (else e alone)
   c.model.tta_shifts = ()                   # embedding head, describe only: average e over these horizontal shifts
   c.model.members = 1                       # embedding head: > 1 trains an ensemble of encoders + heads (e joined)
+  c.model.whiten = "none"                   # embedding head: pairs = whiten each descriptor part with a map fitted
+                                            # after training on the training pairs (models/whitening.py)
+  c.model.whiten_shrink = 1.0               # whiten = pairs: shrinkage s (eigenvalues + s x their mean)
 
   c.loss = "bce"                            # bce | contrastive | triplet
   c.margin = 0.5                            # contrastive / triplet margin (distance units)

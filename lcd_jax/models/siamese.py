@@ -28,6 +28,9 @@ Heads (`model.head`):
 - ensemble (embedding head, `members` M > 1): M (encoder, head) pairs, params
   "encoder", "head", "encoder1", "head1", ...; e = [e_1, ..., e_M] / sqrt(M); the
   triplet loss trains every member on its own distances (train/siamese.py).
+- whitening (embedding head, `whiten="pairs"`): every part of the descriptor (e, and p and
+  HOG when fused) goes through a linear map fitted after training on the training split's
+  positive pairs (`whitening.py`), params "whiten_net", "whiten_pixel", "whiten_hog".
 
 Params: {"encoder": <same tree as DeconvNetAE's encoder>, "head": {...}}.
 `describe` returns f (concat head) or e (embedding head; fused / shift-averaged
@@ -45,11 +48,13 @@ import jax.numpy as jnp
 from lcd_jax import losses
 from lcd_jax.errors import LcdError, require
 from lcd_jax.models.deconvnet import Encoder, l2_normalize
+from lcd_jax.models.whitening import Whitening
 
 HEADS = ("concat", "embedding")
 DISTANCES = ("cosine", "euclidean", "mahalanobis")
 INPUT_NORMS = ("none", "standardize", "patch", "patch_raw")
 BRANCH_FEATURES = ("code", "high")
+WHITENINGS = ("none", "pairs")
 
 
 def standardize(x_BxHxWx1: jax.Array, spread: float = 0.25) -> jax.Array:
@@ -250,6 +255,8 @@ class SiameseNet(nn.Module):
   pixel_in_loss: bool = False  # pixel_weight > 0: train on the fused distance too (else: e alone)
   tta_shifts: Sequence[int] = ()  # embedding head, not training: e averaged over these horizontal shifts
   members: int = 1            # embedding head: > 1 trains an ensemble of (encoder, head) pairs, e joined
+  whiten: str = "none"        # embedding head: "pairs" = each descriptor part whitened by a map fitted after
+                              # training on the training pairs (`whitening.py`); "none"
 
   @property
   def feature_dim(self) -> int:
@@ -273,6 +280,10 @@ class SiameseNet(nn.Module):
                            for m in range(1, int(self.members))]
     self.extra_heads = [EmbeddingHead(self.embed_dim, self.distance, self.dropout, name=f"head{m}")
                         for m in range(1, int(self.members))]
+    if self.whiten == "pairs":   # params "whiten_net", "whiten_pixel", "whiten_hog" (for the parts in use)
+      self.whiten_net = Whitening()
+      self.whiten_pixel = Whitening()
+      self.whiten_hog = Whitening()
 
   def branch(self, x_BxHxWx1: jax.Array, member: int = 0) -> tuple[jax.Array, jax.Array]:
     """(f_BxD L2-normalised code, pre-LCA maps flattened) of ensemble member `member`."""
@@ -286,19 +297,35 @@ class SiameseNet(nn.Module):
     high = inter["pre_lca"].reshape(b, -1)
     return l2_normalize(high if self.branch_feature == "high" else code.reshape(b, -1)), high
 
+  def descriptor_parts(self, e_BxE: jax.Array, x_BxHxWx1: jax.Array) -> dict:
+    """The descriptor's parts before whitening: {"net": e, "pixel": p (pixel_weight > 0),
+    "hog": h (hog_weight > 0)}, each L2-normalised."""
+    parts = {"net": e_BxE}
+    if float(self.pixel_weight) > 0:
+      parts["pixel"] = pixel_descriptor(x_BxHxWx1, self.pixel_window)
+    if float(self.hog_weight) > 0:
+      parts["hog"] = hog_descriptor(x_BxHxWx1)
+    return parts
+
+  def eval_parts(self, x_BxHxWx1: jax.Array) -> dict:
+    """`descriptor_parts` of images as `describe` sees them (test-time shifts included): what the
+    whitening maps are fitted on."""
+    return self.descriptor_parts(self.embed_eval(x_BxHxWx1), x_BxHxWx1)
+
   def fuse(self, e_BxE: jax.Array, x_BxHxWx1: jax.Array) -> jax.Array:
     """pixel_weight w > 0 (and / or hog_weight v > 0): [sqrt(1 - w - v) e, sqrt(w) p, sqrt(v) h]
     (unit norm), so that the squared euclidean distance (and the cosine) is that mix of the
-    embedding's, the pixel descriptor's and HOG's."""
+    embedding's, the pixel descriptor's and HOG's. whiten = "pairs": each part whitened first."""
     w, v = float(self.pixel_weight), float(self.hog_weight)
-    if w <= 0 and v <= 0:
+    if w <= 0 and v <= 0 and self.whiten == "none":
       return e_BxE
-    parts = [jnp.sqrt(1.0 - w - v) * e_BxE]
-    if w > 0:
-      parts.append(jnp.sqrt(w) * pixel_descriptor(x_BxHxWx1, self.pixel_window))
-    if v > 0:
-      parts.append(jnp.sqrt(v) * hog_descriptor(x_BxHxWx1))
-    return jnp.concatenate(parts, axis=-1)
+    parts = self.descriptor_parts(e_BxE, x_BxHxWx1)
+    if self.whiten == "pairs":
+      parts = {k: getattr(self, f"whiten_{k}")(p) for k, p in parts.items()}
+    weights = {"net": 1.0 - w - v, "pixel": w, "hog": v}
+    if len(parts) == 1:
+      return parts["net"]
+    return jnp.concatenate([jnp.sqrt(weights[k]) * p for k, p in parts.items()], axis=-1)
 
   def member_embeddings(self, x_BxHxWx1: jax.Array, train: bool = False) -> list:
     """[e_m (B, E)] of every ensemble member (one for members=1)."""
@@ -400,6 +427,10 @@ def build_siamese(model_config) -> SiameseNet:
   require(members >= 1 and (members == 1 or (head == "embedding" and distance != "mahalanobis")),
           f"config.model.members={members}: an ensemble (> 1) needs model.head=embedding with distance "
           "euclidean or cosine")
+  whiten = str(model_config.get("whiten", "none"))
+  require(whiten in WHITENINGS and (whiten == "none" or (head == "embedding" and distance != "mahalanobis")),
+          f"config.model.whiten={whiten!r}: use one of {', '.join(WHITENINGS)}; \"pairs\" needs "
+          "model.head=embedding with distance euclidean or cosine")
   hidden = _ints(model_config.hidden)
   require(len(hidden) >= 1 and min(hidden) > 0,
           f"config.model.hidden={model_config.hidden}: give the positive widths of the hidden dense layers")
@@ -411,4 +442,4 @@ def build_siamese(model_config) -> SiameseNet:
                     branch_feature=branch_feature, patch_window=patch_window, patch_eps=patch_eps,
                     pixel_weight=pixel_weight, pixel_window=pixel_window, hog_weight=hog_weight,
                     pixel_in_loss=bool(model_config.get("pixel_in_loss", False)), tta_shifts=tta_shifts,
-                    members=members)
+                    members=members, whiten=whiten)

@@ -157,6 +157,10 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
           log.flush()
           bar.set_postfix(loss=f"{last['loss']:.4g}")
           t0, images_since = time.perf_counter(), 0
+        if step == int(config.num_steps) and hasattr(task, "after_training"):
+          # Parameters fitted once training is done (e.g. whitening maps), in the final checkpoint.
+          fitted = task.after_training(module, jax.device_get(state.params), config, data)
+          state = state.replace(params=jax.device_put(fitted, replicated))
         if step % int(config.checkpoint_every) == 0 or step == end:
           checkpoint.save(mngr, step, state)
   except KeyboardInterrupt:

@@ -263,6 +263,23 @@ def get_batch(data, config, step: int) -> dict:
   return {"a": a, "b": b, "label": p["label"]}
 
 
+def after_training(module, params, config, data):
+  """model.whiten = "pairs": fits every descriptor part's whitening map (models/whitening.py) on
+  the training pool's positive pairs, as `describe` sees those images (test-time shifts included)."""
+  if str(config.model.get("whiten", "none")) == "none":
+    return params
+  from lcd_jax.api import _batched
+  from lcd_jax.models import whitening
+  rel = data["relation"]
+  fn = jax.jit(lambda v, x: module.apply(v, to_model_input(x), method="eval_parts"))
+  variables = {"params": params}
+  parts = _batched(lambda x: fn(variables, x), rel.images, int(config.eval.batch_size))
+  fitted = dict(params)
+  for name, x in parts.items():
+    fitted[f"{whitening.PREFIX}{name}"] = whitening.fit(x, rel.positives, float(config.model.whiten_shrink))
+  return fitted
+
+
 # --------------------------------------------------------------------------- evaluation
 
 def _scalars(d: dict) -> dict:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import optax
 from flax.training import train_state
 
@@ -33,4 +34,11 @@ def make_optimizer(config) -> optax.GradientTransformation:
     raise LcdError(f"config.optimizer={config.optimizer!r}: use adam, adamw or sgd")
   if float(config.grad_clip) > 0:
     opt = optax.chain(optax.clip_by_global_norm(float(config.grad_clip)), opt)
+  if "model" in config and str(config.model.get("whiten", "none")) != "none":
+    # Whitening maps are fitted after training (models/whitening.py), never moved by the optimiser
+    # (nor by its weight decay). Only then is the optimiser wrapped: older checkpoints keep their state.
+    from lcd_jax.models.whitening import is_fitted_param
+    opt = optax.multi_transform({"train": opt, "fitted": optax.set_to_zero()},
+                                lambda params: jax.tree_util.tree_map_with_path(
+                                    lambda path, _: "fitted" if is_fitted_param(path) else "train", params))
   return opt

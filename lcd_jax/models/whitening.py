@@ -1,0 +1,60 @@
+"""Learned whitening from matched pairs ("Lw", Radenovic et al., TPAMI 2018): a linear map fitted
+after training that shrinks the directions in which two views of the same place differ.
+
+Given descriptors x of the training images and their positive pairs (u, v), with
+C_w = mean over pairs of (x_u - x_v)(x_u - x_v)^T (the within-place covariance, with
+eigenvalues lambda and eigenvectors U),
+
+    P = U diag(lambda + s * mean(lambda)) ^ -1/2,      x -> l2_normalize((x - mu) P),
+
+mu the mean descriptor and s the shrinkage (`shrink`; it keeps P well conditioned when
+there are fewer pairs than dimensions). A season change that moves every frame along the
+same directions (brightness, snow on the ground) is scaled down; directions that tell places
+apart are not. The map is a `Whitening` module's parameters: the identity until `fit` sets
+them (so an unfitted model describes exactly as without it), and the optimiser leaves them
+alone (`train.state.make_optimizer`: parameters under a top-level key starting with
+`whiten_` are fitted, not trained).
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lcd_jax.errors import require
+
+PREFIX = "whiten_"   # top-level parameter keys of fitted (untrained) whitening maps
+
+
+class Whitening(nn.Module):
+  """x (B, D) -> l2_normalize((x - mean) @ proj); mean 0 and proj = I until fitted."""
+
+  @nn.compact
+  def __call__(self, x_BxD: jax.Array) -> jax.Array:
+    d = x_BxD.shape[-1]
+    mean = self.param("mean", nn.initializers.zeros_init(), (d,), jnp.float32)
+    proj = self.param("proj", lambda _, shape, dtype: jnp.eye(shape[0], dtype=dtype), (d, d), jnp.float32)
+    z = (x_BxD - mean) @ proj
+    return z / jnp.sqrt(jnp.sum(z * z, axis=-1, keepdims=True) + 1e-12)
+
+
+def fit(x_NxD: np.ndarray, pairs_Px2: np.ndarray, shrink: float = 1.0) -> dict:
+  """{"mean": (D,), "proj": (D, D)} float32 from descriptors and their positive pairs (see above)."""
+  x = np.asarray(x_NxD, np.float64)
+  pairs = np.asarray(pairs_Px2, np.int64).reshape(-1, 2)
+  require(x.ndim == 2 and len(x) >= 2, f"whitening: expected (N >= 2, D) descriptors, got shape {x.shape}")
+  require(len(pairs) > 0, "whitening: no positive pairs to fit on; train on data with loop closures")
+  require(shrink > 0, f"whitening shrink={shrink}: must be > 0 (it keeps the map well conditioned)")
+  diff = x[pairs[:, 0]] - x[pairs[:, 1]]
+  c_w = diff.T @ diff / len(diff)
+  lam, u = np.linalg.eigh(c_w)
+  lam = np.maximum(lam, 0.0)
+  lam = lam + float(shrink) * max(float(lam.mean()), 1e-12)
+  return {"mean": x.mean(0).astype(np.float32), "proj": (u / np.sqrt(lam)).astype(np.float32)}
+
+
+def is_fitted_param(path) -> bool:
+  """Whether a parameter (its tree path) belongs to a whitening map."""
+  return bool(path) and str(getattr(path[0], "key", path[0])).startswith(PREFIX)
