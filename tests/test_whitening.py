@@ -111,3 +111,12 @@ def test_nordland_recipe_whitens_all_three_parts():
           "whiten_hog": 36 * (h // 8 - 1) * (w // 8 - 1)}
   for name, d in dims.items():
     assert params[name]["mean"].shape == (d,) and params[name]["proj"].shape == (d, d)
+
+
+def test_whiten_refuses_parts_too_wide_for_a_map():
+  from lcd_jax.models.siamese import build_siamese
+  config = apply_overrides(load_config(SIAMESE), {"model.head": "embedding", "model.whiten": "pairs",
+                                                  "model.hog_weight": 0.3})   # 96 x 336: HOG has 16,236 dims
+  with pytest.raises(LcdError, match="HOG part has 16,236 dimensions"):
+    build_siamese(config.model)
+  build_siamese(apply_overrides(config, {"model.hog_weight": 0.0}).model)   # the embedding alone is fine

@@ -390,6 +390,23 @@ def _ints(v) -> tuple[int, ...]:
   return tuple(int(a) for a in v)
 
 
+MAX_WHITEN_DIM = 4096   # a whitening map is D x D (4,096: 64 MB, fitted in ~20 s here)
+
+
+def _check_whiten_dims(model_config, pixel_weight: float, hog_weight: float, members: int) -> None:
+  h, w = (int(v) for v in model_config.input_size)
+  dims = {"embedding": int(model_config.embed_dim) * members}
+  if pixel_weight > 0:
+    dims["pixel"] = h * w
+  if hog_weight > 0:
+    dims["HOG"] = 36 * max(h // 8 - 1, 0) * max(w // 8 - 1, 0)
+  for part, d in dims.items():
+    require(d <= MAX_WHITEN_DIM,
+            f"config.model.whiten=pairs: the {part} part has {d:,} dimensions at {h}x{w}, and its whitening "
+            f"map would be {d:,} x {d:,}; keep every part <= {MAX_WHITEN_DIM:,} (a smaller model.input_size, "
+            f"the {part} part off, or model.whiten=none)")
+
+
 def build_siamese(model_config) -> SiameseNet:
   """A `SiameseNet` from a config's `model` block (see configs/siamese.py)."""
   head = str(model_config.head)
@@ -431,6 +448,8 @@ def build_siamese(model_config) -> SiameseNet:
   require(whiten in WHITENINGS and (whiten == "none" or (head == "embedding" and distance != "mahalanobis")),
           f"config.model.whiten={whiten!r}: use one of {', '.join(WHITENINGS)}; \"pairs\" needs "
           "model.head=embedding with distance euclidean or cosine")
+  if whiten == "pairs":
+    _check_whiten_dims(model_config, pixel_weight, hog_weight, members)
   hidden = _ints(model_config.hidden)
   require(len(hidden) >= 1 and min(hidden) > 0,
           f"config.model.hidden={model_config.hidden}: give the positive widths of the hidden dense layers")
