@@ -24,15 +24,16 @@ report a true loop or report nothing when there is none.
 The grid reaches into the paper's values (alpha 0.7 - 0.8, gamma 0.8 - 0.9) and
 lower ones: features are centred (detector config `center = "mean"`), so
 unrelated frames score ~0 and the paper's scale applies, but our 300-step
-encoders reach lower similarities for true revisits than the paper's CNN.
+encoders reach lower similarities for true revisits than the paper's CNN, and whitened
+models (`model.whiten=pairs`) lower still (a true revisit ~0.2-0.4, unrelated frames ~0).
 """
 
 import ml_collections
 
 from lcd_jax.detector.config import default_config
 
-ALPHAS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
-GAMMAS = (0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+ALPHAS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
+GAMMAS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 
 
 def get_config() -> ml_collections.ConfigDict:
