@@ -17,6 +17,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.alpha = 0.3                # Data(H): a key frame whose high-dim similarity >= alpha opens its frame range
   c.beta = 0.6                 # key frames: a frame whose similarity to the reference frame < beta is a new key frame
   c.gamma = 0.4                # Data(L): a frame of an open range with low-dim similarity >= gamma is a loop
+                               # (whitened models, model.whiten=pairs, score true revisits lower: ~0.2 suits
+                               # them, e.g. Nordland R@1 0.138 vs 0.037 at 0.4; experiments/README.md)
   c.exclude = 50               # exclusion window: query i may match only frames j <= i - exclude
   c.top_k = 4                  # key frames fetched from Data(H) per query (those >= alpha open ranges)
   c.range_margin = 2           # frames added on both sides of a key frame's range
