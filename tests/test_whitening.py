@@ -78,7 +78,7 @@ def test_train_fits_whitening_into_the_final_checkpoint(tmp_path):
   # the final maps are what `fit` gives on the training pool's pairs
   module = siamese.build_model(config)
   prepared = siamese.prepare(config)
-  fitted = siamese.after_training(module, {k: v for k, v in final.items()}, config, prepared)
+  fitted = siamese.after_training(module, dict(final), config, prepared)
   np.testing.assert_allclose(np.asarray(fitted["whiten_hog"]["proj"]), np.asarray(final["whiten_hog"]["proj"]),
                              rtol=1e-4, atol=1e-5)
   # describe = [sqrt(0.5) W_net(e), sqrt(0.3) W_pix(p), sqrt(0.2) W_hog(h)], unit norm

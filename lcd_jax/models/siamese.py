@@ -317,8 +317,6 @@ class SiameseNet(nn.Module):
     (unit norm), so that the squared euclidean distance (and the cosine) is that mix of the
     embedding's, the pixel descriptor's and HOG's. whiten = "pairs": each part whitened first."""
     w, v = float(self.pixel_weight), float(self.hog_weight)
-    if w <= 0 and v <= 0 and self.whiten == "none":
-      return e_BxE
     parts = self.descriptor_parts(e_BxE, x_BxHxWx1)
     if self.whiten == "pairs":
       parts = {k: getattr(self, f"whiten_{k}")(p) for k, p in parts.items()}
@@ -399,7 +397,7 @@ def _check_whiten_dims(model_config, pixel_weight: float, hog_weight: float, mem
   if pixel_weight > 0:
     dims["pixel"] = h * w
   if hog_weight > 0:
-    dims["HOG"] = 36 * max(h // 8 - 1, 0) * max(w // 8 - 1, 0)
+    dims["HOG"] = jax.eval_shape(hog_descriptor, jax.ShapeDtypeStruct((1, h, w, 1), jnp.float32)).shape[-1]
   for part, d in dims.items():
     require(d <= MAX_WHITEN_DIM,
             f"config.model.whiten=pairs: the {part} part has {d:,} dimensions at {h}x{w}, and its whitening "
