@@ -37,6 +37,7 @@ docstring for when its top k differs from the exact one).
 from __future__ import annotations
 
 import functools
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -110,6 +111,16 @@ def to_host(*arrays) -> tuple:
 
 def _empty_result(m: int, k: int):
   return np.full((m, k), -np.inf, np.float32), np.full((m, k), -1, np.int64)
+
+
+def _finish_search(pending, m: int, k: int):
+  """The dispatched running top-k (or None: nothing eligible) as numpy (scores, int64 ids, -1 where -inf)."""
+  if pending is None:
+    return _empty_result(m, k)
+  s, i = to_host(*pending)
+  i = i.astype(np.int64)
+  i[~np.isfinite(s)] = -1
+  return s, i
 
 
 # ----------------------------------------------------------------------------- quantisation
@@ -376,37 +387,55 @@ class ExactIndex:
     k, q, max_ids = _search_inputs(self, q_MxD, k, max_id)
     if max_ids is None:
       return _empty_result(len(q), k)
-    m = len(q)
-    fn = _chunk_fn(k, self.mesh, self._scale is not None)
     out_s, out_i = [], []
-    for q0 in range(0, m, _QUERY_BLOCK):
+    for q0 in range(0, len(q), _QUERY_BLOCK):
       qb, mb = q[q0:q0 + _QUERY_BLOCK], max_ids[q0:q0 + _QUERY_BLOCK]
       mq = len(qb)
       bucket = min(_QUERY_BLOCK, _next_pow2(mq))   # padded so that few query shapes compile
       if bucket != mq:
         qb = np.concatenate([qb, np.zeros((bucket - mq, self.dim), np.float32)])
         mb = np.concatenate([mb, np.full(bucket - mq, -1, np.int64)])
-      if self.mesh is None:
-        # Host arrays straight into the jitted call (a device_put of them cost ~0.4 ms per search).
-        qd, best_s, best_i = qb, None, None
-      else:
-        # One transfer of the query block and the empty top-k (no per-array uploads or fills).
-        qd, best_s, best_i = jax.device_put(
-            (qb, np.full((bucket, k), -np.inf, np.float32), np.full((bucket, k), -1, np.int32)), self._replicated)
-      for j, (rows_d, scale_d, _) in enumerate(self._dev):
-        if j * self.chunk > int(mb.max()):
-          break  # every id in the rest is past every query's max_id
-        meta = _chunk_meta(j * self.chunk, self._n, mb)
-        if scale_d is None:
-          best_s, best_i = fn(qd, rows_d, meta, best_s, best_i)
-        else:
-          best_s, best_i = fn(qd, rows_d, scale_d, meta, best_s, best_i)
-      s, i = _empty_result(bucket, k) if best_s is None else to_host(best_s, best_i)  # None: nothing eligible
+      s, i = _finish_search(self._dispatch(qb, mb, k), bucket, k)
       out_s.append(s[:mq])
       out_i.append(i[:mq])
-    s, i = np.concatenate(out_s), np.concatenate(out_i).astype(np.int64)
-    i[~np.isfinite(s)] = -1
-    return s, i
+    return np.concatenate(out_s), np.concatenate(out_i)
+
+  def search_started(self, q_1xD: jax.Array, k: int, max_id: int) -> Callable[[], tuple]:
+    """`search` of one query that is already on the device (e.g. an encoder's output, not yet
+    computed), dispatched without waiting for it: returns a function that waits and gives
+    (scores (1, k), ids (1, k)). The caller vouches for q (a finite (1, dim) float32 array: no
+    host checks). The online detector uses it to queue its Data(H) search behind the encoder's
+    program, so neither waits for Python in between (detector frame ~0.2 ms faster)."""
+    k = _check_k(k)
+    require(tuple(q_1xD.shape) == (1, self.dim), f"index.search_started: expected one (1, {self.dim}) query, got {q_1xD.shape}")
+    if self._n == 0:
+      return lambda: _empty_result(1, k)
+    self._sync()
+    pending = self._dispatch(q_1xD, _max_ids(int(max_id), 1, self._n), k)
+    return lambda: _finish_search(pending, 1, k)
+
+  def _dispatch(self, qb, mb, k: int):
+    """Queues the chunk calls for one query block (bucket-sized, host or device); the running
+    top-k on the device, or None when no chunk holds an eligible id."""
+    fn = _chunk_fn(k, self.mesh, self._scale is not None)
+    if self.mesh is None:
+      # Host arrays straight into the jitted call (a device_put of them cost ~0.4 ms per search).
+      qd, best_s, best_i = qb, None, None
+    else:
+      # One transfer of the query block and the empty top-k (no per-array uploads or fills).
+      m = qb.shape[0]
+      qd, best_s, best_i = jax.device_put(
+          (qb, np.full((m, k), -np.inf, np.float32), np.full((m, k), -1, np.int32)), self._replicated)
+    last = int(mb.max())
+    for j, (rows_d, scale_d, _) in enumerate(self._dev):
+      if j * self.chunk > last:
+        break  # every id in the rest is past every query's max_id
+      meta = _chunk_meta(j * self.chunk, self._n, mb)
+      if scale_d is None:
+        best_s, best_i = fn(qd, rows_d, meta, best_s, best_i)
+      else:
+        best_s, best_i = fn(qd, rows_d, scale_d, meta, best_s, best_i)
+    return None if best_s is None else (best_s, best_i)
 
   # -- persistence
 

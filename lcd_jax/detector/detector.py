@@ -38,11 +38,15 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
+import jax.numpy as jnp
+import ml_collections
 import numpy as np
 
 from lcd_jax.detector.encoder import FeatureEncoder
 from lcd_jax.detector import masking
 from lcd_jax.errors import require
+from lcd_jax.index import to_host
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,7 +113,6 @@ def _resolve_config(config):
   # A config from an older file may lack newer fields: fill them from the defaults.
   merged = base.to_dict()
   _deep_update(merged, config.to_dict() if hasattr(config, "to_dict") else dict(config))
-  import ml_collections
   return ml_collections.ConfigDict(merged)
 
 
@@ -138,11 +141,49 @@ def _check_config(c) -> None:
   require(c.fill in masking.FILLS, f"detector fill={c.fill!r}: use one of {', '.join(masking.FILLS)}")
 
 
+@dataclasses.dataclass(frozen=True)
+class _Settings:
+  """The config's per-frame values as plain Python scalars (a ConfigDict attribute costs ~2 us:
+  ~40 us a frame over the ~20 reads of one `add`)."""
+  mode: str
+  alpha: float
+  beta: float
+  gamma: float
+  exclude: int
+  top_k: int
+  range_margin: int
+  consistency: int
+  consistency_tol: int
+  data_h: str
+  keyframe_feature: str
+  center: str
+  center_frames: int
+  fill: str
+  geometric: bool
+  geometric_required: bool
+
+  @classmethod
+  def of(cls, c) -> "_Settings":
+    kinds = {f.name: f.type for f in dataclasses.fields(cls)}
+    cast = {"str": str, "float": float, "int": int, "bool": bool}
+    values = {k: c[k] for k in kinds if k not in ("geometric", "geometric_required")}
+    values.update(geometric=c.geometric.enabled, geometric_required=c.geometric.required)
+    return cls(**{k: cast[kinds[k]](v) for k, v in values.items()})
+
+
+@jax.jit
+def _centred_device(x_1xD, mu_D):
+  """`LoopDetector._centred` of one feature on the device (float32, the same formula)."""
+  v = x_1xD - mu_D
+  return v / jnp.maximum(jnp.linalg.norm(v, axis=1, keepdims=True), 1e-8)
+
+
 class LoopDetector:
   """Online loop-closure detector (see the module docstring).
 
   config: None (defaults of `lcd_jax/detector/config.py` = `configs/detector.py`),
-    a dict of overrides ({"alpha": 0.85}), or a ConfigDict.
+    a dict of overrides ({"alpha": 0.85}), or a ConfigDict. It is read once: `detector.config`
+    is a read-only copy (a FrozenConfigDict); make a new detector to change a threshold.
   model: `lcd_jax.api.load(workdir)` (any trained workdir: autoencoder or
     siamese), or `(module, variables)` / `(module, variables, (H, W))`. Only
     `module.features` is used (Data(L) = "low", Data(H) = "high"), compared by
@@ -151,8 +192,11 @@ class LoopDetector:
   """
 
   def __init__(self, config, model, *, masker=None):
-    self.config = _resolve_config(config)
-    _check_config(self.config)
+    config = _resolve_config(config)
+    _check_config(config)
+    # Read-only (a FrozenConfigDict): the detector reads it once; make a new detector to change it.
+    self.config = ml_collections.FrozenConfigDict(config)
+    self._p = _Settings.of(self.config)
     self.encoder = model if isinstance(model, FeatureEncoder) else FeatureEncoder(model)
     self.masker = masker if masker is not None else masking.make_masker(
         self.config.mask, **{k: self.config.motion[k] for k in ("model", "threshold", "scale", "dilate", "min_area")})
@@ -178,6 +222,7 @@ class LoopDetector:
     self._streak = 0
     self._n_queries = 0
     self._mu = None                                   # (mu_low, mu_high) once known (center = "mean")
+    self._mu_dev = None                               # (self._mu, its device copy) for _start_search
     self._pending = []                                # warm-up frames held until the mean is known
     self.masker.reset()
 
@@ -211,12 +256,12 @@ class LoopDetector:
     """Raw encoder features -> the stored / compared form (centred and re-normalised when center = mean)."""
     low = np.asarray(low, np.float32).reshape(-1)
     high = np.asarray(high, np.float32).reshape(-1)
-    if self.config.center == "mean":
+    if self._p.center == "mean":
       mu_low, mu_high = self._mu
       low, high = low - mu_low, high - mu_high
       low, high = low / max(float(np.linalg.norm(low)), 1e-8), high / max(float(np.linalg.norm(high)), 1e-8)
     # data_h = low (an ablation): Data(H) holds the key frames' low-dimensional descriptors.
-    return (low, low) if self.config.data_h == "low" else (low, high)
+    return (low, low) if self._p.data_h == "low" else (low, high)
 
   def _finish_warmup(self) -> None:
     """Fixes the mean from the held-back frames and inserts them."""
@@ -249,8 +294,11 @@ class LoopDetector:
     image = np.asarray(image)
     require(image.ndim == 2, f"LoopDetector.add: expected one grey (H, W) frame, got shape {image.shape}")
     image = self._preprocess(image)
-    low, high = self.encoder.one(image)
-    return self.add_features(low, high, t, image=image).detection
+    low_d, high_d = self.encoder.start(image)
+    # The first-stage search is queued behind the encoding, before the features come to the host.
+    started = self._start_search(low_d, high_d, len(self) - self._p.exclude)
+    low, high = to_host(low_d, high_d)
+    return self._add(low[0], high[0], t, image, started).detection
 
   def insert(self, image, t: int | None = None) -> None:
     """Adds a frame to the map without querying (e.g. the database traversal)."""
@@ -268,9 +316,12 @@ class LoopDetector:
 
   def add_features(self, low, high, t: int | None = None, image=None) -> Lookup:
     """`add` for precomputed (already masked) raw encoder features."""
+    return self._add(low, high, t, image, None)
+
+  def _add(self, low, high, t, image, started) -> Lookup:
     n = len(self)
     t = n if t is None else int(t)
-    res = self._lookup(low, high, max_frame=n - int(self.config.exclude), query_t=t, image=image)
+    res = self._lookup(low, high, max_frame=n - self._p.exclude, query_t=t, image=image, started=started)
     self.insert_features(low, high, t, image=image)
     return res
 
@@ -289,12 +340,12 @@ class LoopDetector:
     t = n if t is None else int(t)
     last = self._pending[-1][2] if self._pending else (int(self._t.view[-1]) if self._low.n else None)
     require(last is None or t > last, f"LoopDetector: frame id t={t} must increase (last was {last})")
-    require(not self.config.geometric.enabled or image is not None,
+    require(not self._p.geometric or image is not None,
             "LoopDetector: geometric verification needs the frames; pass image=")
-    image = None if not self.config.geometric.enabled else np.asarray(image, np.uint8)
-    if self.config.center == "mean" and self._mu is None:
+    image = None if not self._p.geometric else np.asarray(image, np.uint8)
+    if self._p.center == "mean" and self._mu is None:
       self._pending.append((low, high, t, image, keyframe))
-      if len(self._pending) >= int(self.config.center_frames):
+      if len(self._pending) >= self._p.center_frames:
         self._finish_warmup()
       return
     self._insert(*self._centred(low, high), t, image, keyframe)
@@ -323,43 +374,74 @@ class LoopDetector:
       a = np.asarray(image_HxW, np.float32)
       image_HxW = np.clip(np.rint(a * 255.0 if a.max() <= 1.0 else a), 0, 255).astype(np.uint8)
     mask = self.masker(image_HxW)
-    return masking.fill(image_HxW, mask, self.config.fill)
+    return masking.fill(image_HxW, mask, self._p.fill)
 
   def _is_keyframe(self, low, high) -> bool:
     """Seed 001, Fig. 2: first frame = key frame; the frame after a key frame = reference;
     a frame less similar than beta to the reference = key frame."""
-    desc = low if self.config.keyframe_feature == "low" else high
+    desc = low if self._p.keyframe_feature == "low" else high
     if self._low.n == 0:
       self._ref_pending = True
       return True
     if self._ref_pending:
       self._ref, self._ref_pending = desc.copy(), False
       return False
-    if float(desc @ self._ref) < float(self.config.beta):
+    if float(desc @ self._ref) < self._p.beta:
       self._ref_pending = True
       return True
     return False
 
-  def _ranges(self, high, max_frame: int) -> np.ndarray | None:
+  def _keyframes_by(self, max_frame: int) -> int:
+    """How many key frames start by frame index max_frame (those Data(H) may return)."""
+    return int(np.searchsorted(self._kf.view, max_frame, side="right"))
+
+  def _start_search(self, low_d, high_d, max_frame: int):
+    """Dispatches the lookup's first-stage search (Data(H) in two_tier mode, Data(L) in single)
+    for a frame whose features are still being computed on the device, centred there: returns
+    the waiting function for `_lookup`, or None when the lookup must search itself (nothing to
+    search, warm-up frames held back, or a backend without `search_started`)."""
+    if max_frame < 0 or self._pending or self._low.n == 0:
+      return None
+    if self._p.mode == "two_tier":
+      index, n_ok = self._high_index, self._keyframes_by(max_frame)
+      q, k, max_id = (low_d if self._p.data_h == "low" else high_d), min(self._p.top_k, n_ok), n_ok - 1
+      if n_ok == 0:
+        return None
+    else:
+      index, q, k, max_id = self._low_index, low_d, 1, max_frame
+    if not hasattr(index, "search_started"):
+      return None
+    if self._p.center == "mean":
+      mu = self._mu_device[0 if q is low_d else 1]
+      q = _centred_device(q, mu)
+    return index.search_started(q, k, max_id)
+
+  @property
+  def _mu_device(self):
+    if self._mu_dev is None or self._mu_dev[0] is not self._mu:
+      self._mu_dev = (self._mu, jax.device_put(self._mu))
+    return self._mu_dev[1]
+
+  def _ranges(self, high, max_frame: int, started=None) -> np.ndarray | None:
     """Frame indices of the ranges of the key frames with Data(H) similarity >= alpha."""
     kf = self._kf.view
-    n_ok = int(np.searchsorted(kf, max_frame, side="right"))   # key frames starting by max_frame
+    n_ok = self._keyframes_by(max_frame)
     if n_ok == 0:
       return None
-    k = min(int(self.config.top_k), n_ok)
-    scores, ids = self._high_index.search(high[None], k, max_id=n_ok - 1)
-    alpha = float(self.config.alpha)
+    k = min(self._p.top_k, n_ok)
+    scores, ids = started() if started is not None else self._high_index.search(high[None], k, max_id=n_ok - 1)
+    alpha = self._p.alpha
     sel = [j for j, s in zip(ids[0].tolist(), scores[0].tolist()) if 0 <= j < n_ok and s >= alpha]
     if not sel:
       return None
     # A handful of short ranges: Python sets beat numpy's per-call overhead here (~0.1 ms a frame).
-    m, frames = int(self.config.range_margin), set()
+    m, frames = self._p.range_margin, set()
     for i in sel:
       end = int(kf[i + 1]) - 1 if i + 1 < len(kf) else self._low.n - 1
       frames.update(range(max(0, int(kf[i]) - m), min(max_frame, end + m) + 1))
     return np.array(sorted(frames), np.int64), len(sel)
 
-  def _lookup(self, low, high, *, max_frame: int, query_t: int, image) -> Lookup:
+  def _lookup(self, low, high, *, max_frame: int, query_t: int, image, started=None) -> Lookup:
     q = self._n_queries
     self._n_queries += 1
     match, score, n_ranges = -1, -np.inf, 0
@@ -367,8 +449,8 @@ class LoopDetector:
       if self._pending:        # a query needs the map: the warm-up ends here
         self._finish_warmup()
       low, high = self._centred(low, high)
-      if self.config.mode == "two_tier":
-        found = self._ranges(high, max_frame)
+      if self._p.mode == "two_tier":
+        found = self._ranges(high, max_frame, started)
         if found is not None:
           idx, n_ranges = found
           # numpy's own loop, not BLAS: OpenBLAS threads keep spinning after a call and slow
@@ -377,25 +459,25 @@ class LoopDetector:
           b = int(np.argmax(s))
           match, score = int(idx[b]), float(s[b])
       else:
-        scores, ids = self._low_index.search(low[None], 1, max_id=max_frame)
+        scores, ids = started() if started is not None else self._low_index.search(low[None], 1, max_id=max_frame)
         j, s = int(np.asarray(ids)[0, 0]), float(np.asarray(scores)[0, 0])
         if 0 <= j <= max_frame:
           match, score, n_ranges = j, s, 1
     # Temporal consistency over consecutive queries.
-    candidate = match >= 0 and score >= float(self.config.gamma)
+    candidate = match >= 0 and score >= self._p.gamma
     if candidate:
       agree = (self._last_query is not None and self._last_query[0] == q - 1
-               and abs(match - self._last_query[1]) <= int(self.config.consistency_tol))
+               and abs(match - self._last_query[1]) <= self._p.consistency_tol)
       self._streak = self._streak + 1 if agree else 1
       self._last_query = (q, match)
     else:
       self._streak = 0
     detection = None
-    if candidate and self._streak >= int(self.config.consistency):
+    if candidate and self._streak >= self._p.consistency:
       verified = None
-      if self.config.geometric.enabled:
+      if self._p.geometric:
         verified = self._verify(image, match)
-      if not (self.config.geometric.required and verified is False):
+      if not (self._p.geometric_required and verified is False):
         detection = Detection(query=int(query_t), match=int(self._t.view[match]), score=score, verified=verified)
     return Lookup(match=match, score=score, n_ranges=n_ranges, detection=detection)
 

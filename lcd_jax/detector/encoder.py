@@ -57,11 +57,16 @@ class FeatureEncoder:
       h.update(np.ascontiguousarray(a).tobytes())
     return h.hexdigest()
 
-  def one(self, image_HxW: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(low_D, high_F) of one grey frame (any size: resized to the model's input)."""
+  def start(self, image_HxW: np.ndarray) -> tuple[jax.Array, jax.Array]:
+    """Dispatches one grey frame's encoding (any size: resized to the model's input) without
+    waiting for it: (low (1, D), high (1, F)) device arrays, ready once computed."""
     x = image_io.resize(np.asarray(image_HxW, np.uint8), self.input_size)[None]
     out = self._fn(x)
-    low, high = to_host(out["low"], out["high"])
+    return out["low"], out["high"]
+
+  def one(self, image_HxW: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(low_D, high_F) of one grey frame (any size: resized to the model's input)."""
+    low, high = to_host(*self.start(image_HxW))
     return np.array(low[0], np.float32), np.array(high[0], np.float32)
 
   def many(self, images_NxHxW: np.ndarray, batch_size: int = 128) -> tuple[np.ndarray, np.ndarray]:

@@ -29,7 +29,7 @@ def measure_latency(detector, n_map: int = 10000, *, n_queries: int = 200, warmu
   """
   from lcd_jax.detector.detector import LoopDetector
   rng = np.random.default_rng(seed)
-  config = detector.config.copy_and_resolve_references()
+  config = detector.config.as_configdict()   # a mutable copy
   config.exclude = 1
   det = LoopDetector(config, detector.encoder, masker=detector.masker)
   if detector.center is not None:

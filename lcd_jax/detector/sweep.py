@@ -36,11 +36,12 @@ def run_sweep(model, dataset, config, points: list[dict], *, exclude: int | None
     qfeats = encode_frames(base, dataset.queries)
   rows = []
   for point in tqdm(points, desc="sweep", unit="point", disable=not progress):
-    det = LoopDetector(config, base.encoder, masker=base.masker)
+    point_config = config.copy_and_resolve_references()
+    for k, v in point.items():
+      _set(point_config, k, v)
+    det = LoopDetector(point_config, base.encoder, masker=base.masker)
     if base.center is not None:
       det.set_center(*base.center)
-    for k, v in point.items():
-      _set(det.config, k, v)
     r = process_sequence(det, features=feats, query_features=qfeats, progress=False)
     center = det.center
     m = evaluate_result(r, dataset, exclude=int(config.exclude))
