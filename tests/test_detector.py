@@ -200,6 +200,33 @@ def test_add_streams_images_end_to_end(encoder):
     det.add(np.zeros((2, 20, 40), np.uint8))
 
 
+@pytest.mark.parametrize("mode,center,exclude", [("two_tier", "none", 1), ("two_tier", "mean", 3), ("single", "mean", 1)])
+def test_add_equals_add_features_of_the_frames_encodings(encoder, mode, center, exclude, tmp_path):
+  # add() queues the first-stage search on the device and stores each frame during the next
+  # frame's encoding; what it reports and stores must equal the plain feature path's.
+  rng = np.random.default_rng(3)
+  base = rng.integers(0, 255, (5, 20, 40)).astype(np.float32)
+  frames = np.clip(base[np.arange(30) % 5] + rng.normal(0, 12, (30, 20, 40)), 0, 255).astype(np.uint8)
+  cfg = dict(mode=mode, center=center, exclude=exclude, center_frames=4, alpha=0.2, beta=0.95, gamma=0.3)
+  a, b = make(encoder, **cfg), make(encoder, **cfg)
+  got, want = [], []
+  for i, f in enumerate(frames):
+    got.append(a.add(f, t=10 * i))
+    want.append(b.add_features(*encoder.one(f), t=10 * i).detection)
+    if i == 17:   # saving or reading the map in between sees every frame
+      a.save(str(tmp_path / "a.npz"))
+      assert len(a) == len(b) == 18 and a.n_keyframes == b.n_keyframes
+  # Scores of a device search use the query centred on the device: equal to float32 rounding.
+  key = lambda ds: [None if d is None else (d.query, d.match, d.verified, round(d.score, 5)) for d in ds]
+  assert key(got) == key(want) and sum(d is not None for d in got) >= 5
+  np.testing.assert_array_equal(a.keyframes, b.keyframes)
+  np.testing.assert_array_equal(a.frame_ids, b.frame_ids)
+  np.testing.assert_allclose(a._low.view, b._low.view, rtol=0, atol=1e-6)
+  resumed = load_map(str(tmp_path / "a.npz"), encoder)
+  assert len(resumed) == 18
+  assert key([resumed.add(f, t=10 * i) for i, f in enumerate(frames[18:], 18)]) == key(got[18:])
+
+
 def test_cross_traversal_insert_then_query(encoder):
   from lcd_jax.detector import run_sequence
   rng = np.random.default_rng(1)

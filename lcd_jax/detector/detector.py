@@ -224,14 +224,25 @@ class LoopDetector:
     self._mu = None                                   # (mu_low, mu_high) once known (center = "mean")
     self._mu_dev = None                               # (self._mu, its device copy) for _start_search
     self._pending = []                                # warm-up frames held until the mean is known
+    self._deferred = None                             # the last add()'s frame, stored by _flush()
     self.masker.reset()
 
+  def _flush(self) -> None:
+    """Stores the frame the last `add` left to store: `add` stores each frame while the next one
+    is being encoded (the encoder leaves a core idle; ~30 us a frame off the critical path), and
+    everything that reads the map calls this first, so the deferral is never seen."""
+    d = self._deferred
+    if d is not None:
+      self._deferred = None
+      self._store(*d)
+
   def __len__(self) -> int:
-    return self._low.n + len(self._pending)
+    return self._low.n + len(self._pending) + (self._deferred is not None)
 
   @property
   def center(self) -> tuple[np.ndarray, np.ndarray] | None:
     """(mu_low, mu_high) the features are centred on, or None (not known yet / center = none)."""
+    self._flush()
     return self._mu
 
   def calibrate(self, frames) -> None:
@@ -246,6 +257,7 @@ class LoopDetector:
 
   def set_center(self, mu_low, mu_high) -> None:
     """Sets the centring mean directly (raw, uncentred feature space)."""
+    self._flush()
     d_low, d_high = self.encoder.dims
     mu_low, mu_high = np.asarray(mu_low, np.float32).reshape(-1), np.asarray(mu_high, np.float32).reshape(-1)
     require(mu_low.shape == (d_low,) and mu_high.shape == (d_high,),
@@ -275,16 +287,19 @@ class LoopDetector:
 
   @property
   def n_keyframes(self) -> int:
+    self._flush()
     return self._kf.n
 
   @property
   def keyframes(self) -> np.ndarray:
     """Frame ids of the key frames."""
+    self._flush()
     return self._t.view[self._kf.view]
 
   @property
   def frame_ids(self) -> np.ndarray:
     """Frame ids of every frame in the map (warm-up frames included)."""
+    self._flush()
     return np.r_[self._t.view, np.array([p[2] for p in self._pending], np.int64)]
 
   # ------------------------------------------------------------------ public streaming API
@@ -295,19 +310,22 @@ class LoopDetector:
     require(image.ndim == 2, f"LoopDetector.add: expected one grey (H, W) frame, got shape {image.shape}")
     image = self._preprocess(image)
     low_d, high_d = self.encoder.start(image)
+    self._flush()   # the previous frame, while this one encodes
     # The first-stage search is queued behind the encoding, before the features come to the host.
     started = self._start_search(low_d, high_d, len(self) - self._p.exclude)
     low, high = to_host(low_d, high_d)
-    return self._add(low[0], high[0], t, image, started).detection
+    return self._add(low[0], high[0], t, image, started, defer=True).detection
 
   def insert(self, image, t: int | None = None) -> None:
     """Adds a frame to the map without querying (e.g. the database traversal)."""
+    self._flush()
     image = self._preprocess(np.asarray(image))
     low, high = self.encoder.one(image)
     self.insert_features(low, high, t, image=image)
 
   def query(self, image) -> Detection | None:
     """Looks a frame up in the whole map without adding it (cross-traversal queries)."""
+    self._flush()
     image = self._preprocess(np.asarray(image))
     low, high = self.encoder.one(image)
     return self.query_features(low, high, image=image).detection
@@ -316,17 +334,23 @@ class LoopDetector:
 
   def add_features(self, low, high, t: int | None = None, image=None) -> Lookup:
     """`add` for precomputed (already masked) raw encoder features."""
+    self._flush()
     return self._add(low, high, t, image, None)
 
-  def _add(self, low, high, t, image, started) -> Lookup:
+  def _add(self, low, high, t, image, started, defer: bool = False) -> Lookup:
     n = len(self)
-    t = n if t is None else int(t)
-    res = self._lookup(low, high, max_frame=n - self._p.exclude, query_t=t, image=image, started=started)
-    self.insert_features(low, high, t, image=image)
+    frame = self._checked_frame(low, high, t, image)
+    res = self._lookup(frame[0], frame[1], max_frame=n - self._p.exclude, query_t=frame[2], image=image,
+                       started=started)
+    if defer:
+      self._deferred = frame + (None,)
+    else:
+      self._store(*frame, None)
     return res
 
   def query_features(self, low, high, image=None, query_t: int | None = None) -> Lookup:
     """`query` for precomputed raw encoder features."""
+    self._flush()
     return self._lookup(low, high, max_frame=len(self) - 1,
                         query_t=self._n_queries if query_t is None else int(query_t), image=image)
 
@@ -334,15 +358,22 @@ class LoopDetector:
     """Appends a frame (raw encoder features) to Data(L), and to Data(H) when it is a key frame.
 
     keyframe: None = seed 001's beta rule; True / False force the decision."""
+    self._flush()
+    self._store(*self._checked_frame(low, high, t, image), keyframe)
+
+  def _checked_frame(self, low, high, t, image) -> tuple:
+    """(low, high, t, image) of a frame about to be stored (flattened; t defaults to the frame index;
+    image kept only for geometric verification), or a one-line error."""
     low = np.asarray(low, np.float32).reshape(-1)
     high = np.asarray(high, np.float32).reshape(-1)
-    n = len(self)
-    t = n if t is None else int(t)
+    t = len(self) if t is None else int(t)
     last = self._pending[-1][2] if self._pending else (int(self._t.view[-1]) if self._low.n else None)
     require(last is None or t > last, f"LoopDetector: frame id t={t} must increase (last was {last})")
     require(not self._p.geometric or image is not None,
             "LoopDetector: geometric verification needs the frames; pass image=")
-    image = None if not self._p.geometric else np.asarray(image, np.uint8)
+    return low, high, t, (None if not self._p.geometric else np.asarray(image, np.uint8))
+
+  def _store(self, low, high, t: int, image, keyframe: bool | None) -> None:
     if self._p.center == "mean" and self._mu is None:
       self._pending.append((low, high, t, image, keyframe))
       if len(self._pending) >= self._p.center_frames:
@@ -493,6 +524,7 @@ class LoopDetector:
 
   def save(self, path: str) -> None:
     """Writes the whole map atomically (a crash keeps the previous file)."""
+    self._flush()
     from lcd_jax.detector.mapstore import save_map
     save_map(self, path)
 

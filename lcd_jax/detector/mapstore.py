@@ -29,6 +29,7 @@ def save_map(detector, path: str) -> None:
   """Writes `detector`'s map and streaming state to `path` atomically."""
   from lcd_jax.detector.masking import MotionMasker
   d = detector
+  d._flush()   # the last add()'s frame, if not yet stored
   header = {
       "format": FORMAT, "version": VERSION,
       "config": d.config.to_dict(),

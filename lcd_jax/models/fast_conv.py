@@ -29,17 +29,22 @@ N_ACC = 5  # independent partial sums per output (measured: 1 -> 1.45x slower, 3
 
 
 def _exp_nonpos(x: jax.Array) -> jax.Array:
-  """exp(x) for float32 x <= 0: Cephes expf (Cody-Waite reduction, degree-5 polynomial), within
-  1e-7 relative; plain multiply-adds that vectorise inside the conv loop (XLA's expm1 halved its speed)."""
+  """exp(x) for float32 x <= 0: Cephes expf (degree-5 polynomial on |r| <= ln2 / 2), within
+  1e-7 relative; plain multiply-adds that vectorise inside the conv loop (XLA's expm1 halved its speed).
+
+  n = round(x / ln2) comes from the bits of x / ln2 + 1.5 * 2**23 (the float's rounding puts n in
+  its low mantissa bits: no round or float -> int conversion), and r = x - n ln2 is one FMA with
+  ln2 in float32 (its error, n * 1.9e-9, is below 1e-9 in exp(x) for every x <= 0): 25% less
+  ELU time than Cephes' two-constant reduction, one frame 1.18 -> 1.14 ms."""
   x = jnp.maximum(x, -87.0)
-  fx = jnp.floor(x * 1.44269504088896341 + 0.5)
-  r = x - fx * 0.693359375 + fx * 2.12194440e-4
+  t = x * 1.44269504088896341 + 12582912.0
+  n = jax.lax.bitcast_convert_type(t, jnp.int32) - 0x4B400000
+  r = x - n.astype(jnp.float32) * 0.6931471805599453
   p = jnp.float32(1.9875691500e-4)
   for c in (1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1):
     p = p * r + c
   y = p * (r * r) + r + 1.0
-  scale = jax.lax.bitcast_convert_type((fx.astype(jnp.int32) + 127) << 23, jnp.float32)  # 2 ** fx
-  return y * scale
+  return y * jax.lax.bitcast_convert_type((n + 127) << 23, jnp.float32)  # * 2 ** n
 
 
 @jax.custom_jvp
