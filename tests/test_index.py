@@ -72,6 +72,25 @@ def test_add_one_search_one_like_the_detector():
       _check(idx, db[:n], db[n - 1:n] * 0.9 + _unit(1, seed=n) * 0.1, 3, max_id=max(n - 5, -1))
 
 
+@pytest.mark.parametrize("dtype", ["float32", "int8"])
+def test_search_started_on_a_device_query_equals_search(dtype):
+  import jax
+  db = _unit(300, seed=4)
+  idx = ExactIndex(D, dtype=dtype, chunk=64, mesh=None)
+  s, i = idx.search_started(jax.numpy.asarray(db[:1]), 3, max_id=10)()   # empty index
+  assert (i == -1).all() and np.isneginf(s).all()
+  idx.add(db[:1])
+  idx.search(db[:1], 1)
+  idx.add(db[1:])                                   # rows not yet on the device: synced by the call
+  for q, k, max_id in ((db[7:8] * 0.8 + _unit(1, seed=5) * 0.2, 4, 299), (db[200:201], 3, 130), (db[5:6], 5, 1)):
+    s, i = idx.search_started(jax.device_put(q), k, max_id)()
+    want_s, want_i = idx.search(q, k, max_id=max_id)
+    np.testing.assert_array_equal(i, want_i)
+    np.testing.assert_allclose(s, want_s, rtol=0, atol=1e-6)
+  with pytest.raises(LcdError, match=r"one \(1, 16\) query"):
+    idx.search_started(jax.numpy.zeros((2, D)), 3, 10)
+
+
 def test_k_larger_than_the_database_and_empty_index():
   idx = ExactIndex(D, mesh=None)
   s, i = idx.search(_unit(2), 3)

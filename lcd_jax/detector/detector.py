@@ -16,6 +16,13 @@ pre-bottleneck maps (Data(H), key frames only), then
    reference frame; a later frame whose similarity to the reference falls below
    beta becomes a key frame and the frame after it the new reference.
 
+Timing of `add` (one frame, batch 1): the encoding is dispatched, then, while the
+encoder's program runs (on one core), the previous frame is stored and step 1's
+search is queued on the device behind the encoding, so it starts the moment the
+features exist; the features then come to the host for steps 2-5. Results equal
+`add_features(*encoder.one(frame))` (tested); the frame an `add` returns for is
+stored by the next call that touches the map.
+
 Descriptor scale. Our encoders' raw features share a large common component:
 the cosine of two unrelated world frames is ~0.98, so seed 001's thresholds
 (beta = 0.6, alpha ~ 0.8, gamma ~ 0.95) would be meaningless on them. With
