@@ -229,7 +229,7 @@ class LoopDetector:
     self._streak = 0
     self._n_queries = 0
     self._mu = None                                   # (mu_low, mu_high) once known (center = "mean")
-    self._mu_dev = None                               # (self._mu, its device copy) for _start_search
+    self._mu_dev = None                               # self._mu on the device, for _start_search
     self._pending = []                                # warm-up frames held until the mean is known
     self._deferred = None                             # the last add()'s frame, stored by _flush()
     self.masker.reset()
@@ -270,6 +270,7 @@ class LoopDetector:
     require(mu_low.shape == (d_low,) and mu_high.shape == (d_high,),
             f"set_center: expected means of sizes {d_low} and {d_high}, got {mu_low.shape} and {mu_high.shape}")
     self._mu = (mu_low, mu_high)
+    self._mu_dev = jax.device_put(self._mu)
 
   def _centred(self, low, high):
     """Raw encoder features -> the stored / compared form (centred and re-normalised when center = mean)."""
@@ -450,15 +451,9 @@ class LoopDetector:
     if not hasattr(index, "search_started"):
       return None
     if self._p.center == "mean":
-      mu = self._mu_device[0 if q is low_d else 1]
+      mu = self._mu_dev[0 if q is low_d else 1]
       q = _centred_device(q, mu)
     return index.search_started(q, k, max_id)
-
-  @property
-  def _mu_device(self):
-    if self._mu_dev is None or self._mu_dev[0] is not self._mu:
-      self._mu_dev = (self._mu, jax.device_put(self._mu))
-    return self._mu_dev[1]
 
   def _ranges(self, high, max_frame: int, started=None) -> np.ndarray | None:
     """Frame indices of the ranges of the key frames with Data(H) similarity >= alpha."""
