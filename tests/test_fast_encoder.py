@@ -207,6 +207,20 @@ def test_conv3x3_and_fused_pool_match_lax():
   np.testing.assert_array_equal(fast_conv.from_cmajor(sw), sw_ref)
 
 
+@pytest.mark.parametrize("c_in,c_out", [(2, 3), (8, 5), (5, 8), (6, 7)])
+def test_kernel_gradient_in_each_form(c_in, c_out):
+  """`_kernel_grad` in all its forms (one reduction per channel pair; XLA's convolution with gz as
+  the kernel; the same with the roles swapped, taps flipped) equals the convolution's own VJP."""
+  rng = np.random.default_rng(c_in * 10 + c_out)
+  x = jnp.asarray(rng.standard_normal((c_in, 6, 10, 3)).astype(np.float32))
+  k = jnp.asarray(rng.standard_normal((3, 3, c_in, c_out)).astype(np.float32))
+  g = jnp.asarray(rng.standard_normal((c_out, 6, 10, 3)).astype(np.float32))
+  conv = lambda k: jax.lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("CHWN", "HWIO", "CHWN"))
+  (want,) = jax.vjp(conv, k)[1](g)
+  got = jax.jit(fast_conv._kernel_grad)(x, g)
+  np.testing.assert_allclose(got, want, atol=1e-5 * float(jnp.abs(want).max()))
+
+
 def test_unpool_and_pool_gradients_match_switch_pool():
   rng = np.random.default_rng(1)
   x = jnp.asarray(rng.integers(0, 3, (2, 6, 8, 3)).astype(np.float32))   # small integers: ties

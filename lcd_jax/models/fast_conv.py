@@ -121,14 +121,44 @@ def _conv_bwd(activation, n_acc, res, g_OxHxWxB):
   # Input gradient: the same kind of conv, of gz with the flipped, channel-swapped kernel.
   k_flip = jnp.transpose(kernel[::-1, ::-1], (0, 1, 3, 2))
   gx = _conv_scan(gz, k_flip, jnp.zeros((c_in,), gz.dtype), ACTIVATIONS[None][0], n_acc)
-  # Kernel gradient: a convolution of x (C_in as batch, the tile's images as features) with gz as
-  # an H x W kernel, giving the 3 x 3 taps; 3-5x faster here than 9 small matrix products. gz goes
-  # in as HWIO explicitly: given as OHWI inside the tile loop, XLA emits a naive loop 3.5x slower.
-  gk = jax.lax.conv_general_dilated(x, jnp.transpose(gz, (1, 2, 3, 0)), (1, 1), ((1, 1), (1, 1)),
-                                    dimension_numbers=("NHWC", "HWIO", "NHWC"))   # (C_in, 3, 3, C_out)
-  gk = jnp.transpose(gk, (1, 2, 0, 3))
   gb = jnp.sum(gz, axis=tuple(range(1, gz.ndim)))
-  return gx, gk, gb
+  return gx, _kernel_grad(x, gz), gb
+
+
+EIGEN_LANES = 8          # XLA's convolution (Eigen) is 2-3x faster when its output features are a multiple of this
+MAX_REDUCE_PAIRS = 32    # above this many (in, out) channel pairs the reductions' program grows too long
+
+
+def _kernel_grad(x_IxHxWxB, gz_OxHxWxB):
+  """(3, 3, C_in, C_out): sum over pixels and images of xp[i, y + dy, x + dx] * gz[o, y, x].
+
+  As a convolution of x (C_in as batch, the images as features) with gz as an H x W kernel when
+  C_out is a multiple of 8 lanes, or the same convolution with the roles swapped (gz as batch, x
+  as kernel: the taps come out flipped) when C_in is; otherwise, as one 9-output reduction per
+  (in, out) channel pair over (W, B), then H. Per layer of the default model (one thread, tile
+  16): 2.3-7.0 ms instead of 7.3-19.3 (1-2-3 and 5-3-2-1 channels), 1.3 / 5.2 instead of 3.0 /
+  12.1 ms (8 -> 5); the kernel gradient was 42% of a train step."""
+  c_in, c_out = x_IxHxWxB.shape[0], gz_OxHxWxB.shape[0]
+  conv = lambda a, b: jax.lax.conv_general_dilated(   # b in as HWIO explicitly (OHWI: a naive loop, 3.5x slower)
+      a, jnp.transpose(b, (1, 2, 3, 0)), (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  if c_out % EIGEN_LANES and c_in % EIGEN_LANES == 0:
+    return jnp.transpose(conv(gz_OxHxWxB, x_IxHxWxB)[:, ::-1, ::-1, :], (1, 2, 3, 0))
+  if c_out % EIGEN_LANES == 0 or c_in * c_out > MAX_REDUCE_PAIRS:
+    return jnp.transpose(conv(x_IxHxWxB, gz_OxHxWxB), (1, 2, 0, 3))
+  h, w = gz_OxHxWxB.shape[1:3]
+  zeros = (jnp.zeros((), gz_OxHxWxB.dtype),) * 9
+  add = lambda a, b: tuple(ai + bi for ai, bi in zip(a, b))
+
+  def one_input_channel(_, xp_i):   # a scan step: xp stays one materialised array (fused into the
+    sums = []                        # reductions, its producer, e.g. an unpool, ran 9 times: 3x slower)
+    for o in range(c_out):
+      taps = tuple(xp_i[dy:dy + h, dx:dx + w] * gz_OxHxWxB[o] for dy in range(3) for dx in range(3))
+      rows = jax.lax.reduce(taps, zeros, add, tuple(range(1, taps[0].ndim)))   # 9 x (H,): one pass
+      sums.append(jnp.stack([jnp.sum(r) for r in rows]))
+    return None, jnp.stack(sums)
+
+  _, sums = jax.lax.scan(one_input_channel, None, _pad_hw(x_IxHxWxB))   # (C_in, C_out, 9)
+  return jnp.transpose(sums.reshape(c_in, c_out, 3, 3), (2, 3, 0, 1))
 
 
 _conv.defvjp(_conv_fwd, _conv_bwd)
