@@ -93,15 +93,22 @@ class Encoder(nn.Module):
   tile: int = 16       # fast path: images per batch tile
 
   @nn.compact
-  def __call__(self, x_BxHxWx1: jax.Array, tile: int | None = None):
-    """tile: the fast path's batch tile for this call (default `self.tile`; the same function)."""
+  def __call__(self, x_BxHxWx1: jax.Array, tile: int | None = None, maps: bool = True):
+    """tile: the fast path's batch tile for this call (default `self.tile`; the same function).
+    maps=False: only "pre_lca" and "code" in the intermediates (the fast path then encodes a batch
+    of several tiles through `fast_conv.encode_last_pool`, 7% faster)."""
     act = activation_fn(self.activation)
-    if use_fast(self.impl, self.stages, x_BxHxWx1.shape[1:3]):
+    tile = tile or self.tile
+    fast = use_fast(self.impl, self.stages, x_BxHxWx1.shape[1:3])
+    if fast:
       convs = [ConvParams(co, ci, name=f"conv{n + 1}")()
                for n, (ci, co) in enumerate(fast_conv.conv_widths(self.stages, x_BxHxWx1.shape[-1]))]
+    if fast and not maps and x_BxHxWx1.shape[0] > tile:
+      inter, switches = {}, []
+      x = fast_conv.encode_last_pool(convs, self.stages, self.activation, x_BxHxWx1, tile)
+    elif fast:
       inter, tiles = fast_conv.tiled(
-          lambda x_b, _: fast_conv.encoder_tile(convs, self.stages, self.activation, x_b), tile or self.tile,
-          x_BxHxWx1)
+          lambda x_b, _: fast_conv.encoder_tile(convs, self.stages, self.activation, x_b), tile, x_BxHxWx1)
       switches = list(inter.pop("switches"))
       # The same switches, still in the fast path's per-tile layout: the fast decoder takes these
       # directly (transposing int8 switches to NHWC and back cost ~15% of a train step).
@@ -204,7 +211,7 @@ class DeconvNetAE(nn.Module):
 
   def features(self, x_BxHxWx1: jax.Array) -> dict:
     """{"low": L2-normalised LCA code (B, C*K), "high": L2-normalised pre-LCA maps (B, h*w*C)}."""
-    code, enc = self.encoder(x_BxHxWx1, tile=self.encode_tile)
+    code, enc = self.encoder(x_BxHxWx1, tile=self.encode_tile, maps=False)
     b = code.shape[0]
     return {"low": l2_normalize(code.reshape(b, -1)), "high": l2_normalize(enc["pre_lca"].reshape(b, -1))}
 

@@ -88,18 +88,18 @@ def _partial_sums(terms, n_acc):
   return accs[0]
 
 
+def _channel(xp_CxHxWxB, k_3x3xI, b, act, n_acc):
+  """One output channel of the 3x3 convolution of the padded input: (H, W, B)."""
+  c_in, h, w = xp_CxHxWxB.shape[0], xp_CxHxWxB.shape[1] - 2, xp_CxHxWxB.shape[2] - 2
+  terms = [k_3x3xI[dy, dx, ci] * xp_CxHxWxB[ci, dy:dy + h, dx:dx + w]
+           for dy in range(3) for dx in range(3) for ci in range(c_in)]
+  return act(_partial_sums(terms, n_acc) + b)
+
+
 def _conv_scan(x_CxHxWxB, kernel_3x3xIxO, bias_O, act, n_acc):
-  c_in, h, w = x_CxHxWxB.shape[:3]
   xp = _pad_hw(x_CxHxWxB)
   k_Ox3x3xI = jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2))
-
-  def one_channel(_, kb):
-    k_3x3xI, b = kb
-    terms = [k_3x3xI[dy, dx, ci] * xp[ci, dy:dy + h, dx:dx + w]
-             for dy in range(3) for dx in range(3) for ci in range(c_in)]
-    return None, act(_partial_sums(terms, n_acc) + b)
-
-  _, y_OxHxWxB = jax.lax.scan(one_channel, None, (k_Ox3x3xI, bias_O))
+  _, y_OxHxWxB = jax.lax.scan(lambda _, kb: (None, _channel(xp, kb[0], kb[1], act, n_acc)), None, (k_Ox3x3xI, bias_O))
   return y_OxHxWxB
 
 
@@ -179,6 +179,38 @@ def conv3x3(x_CxHxWxB: jax.Array, kernel_3x3xIxO: jax.Array, bias_O: jax.Array,
   return _conv(x_CxHxWxB, kernel_3x3xIxO, bias_O, activation, n_acc)
 
 
+def _parity_planes(xp_CxHxWxB):
+  """[row parity][column parity] planes of a padded input, split once before a channel loop."""
+  return [[xp_CxHxWxB[:, a::2, b::2] for b in range(2)] for a in range(2)]
+
+
+def _plane_taps(planes, h2, w2):
+  """tap(py, px, dy, dx, ci) = xp[ci, py + dy + 2i, px + dx + 2j] over the pooled grid (i, j), as a
+  contiguous slice of the parity planes."""
+  def tap(py, px, dy, dx, ci):
+    oy, ox = (py + dy) // 2, (px + dx) // 2
+    return planes[(py + dy) % 2][(px + dx) % 2][ci, oy:oy + h2, ox:ox + w2]
+  return tap
+
+
+def _strided_taps(xp, h2, w2):
+  """The same taps as strided slices of the padded input itself: as fast when the batch (innermost)
+  fills the SIMD lanes, and no planes to copy first."""
+  return lambda py, px, dy, dx, ci: xp[ci, py + dy:py + dy + 2 * h2:2, px + dx:px + dx + 2 * w2:2]
+
+
+def _pool_phases(tap, k_3x3xI, c_in, n_acc):
+  """The 4 window positions (row-major) of one output channel's 2x2 pooling windows, before bias
+  and activation: 4 stride-2 convolutions (taps from `_plane_taps` or `_strided_taps`)."""
+  return [_partial_sums([k_3x3xI[dy, dx, ci] * tap(py, px, dy, dx, ci)
+                         for dy in range(3) for dx in range(3) for ci in range(c_in)], n_acc)
+          for py in range(2) for px in range(2)]
+
+
+def _max4(v):
+  return jnp.maximum(jnp.maximum(v[0], v[1]), jnp.maximum(v[2], v[3]))
+
+
 def _conv_pool_scan(x_CxHxWxB, kernel_3x3xIxO, bias_O, act, n_acc):
   """conv3x3 + act + 2x2 switch pool in one pass per output channel, without the full-size output:
   the 4 window positions are 4 stride-2 convolutions, and as act is monotonic,
@@ -188,27 +220,14 @@ def _conv_pool_scan(x_CxHxWxB, kernel_3x3xIxO, bias_O, act, n_acc):
   odd, split once before the channel loop), so every tap is a contiguous slice: with one image
   (B = 1, the online detector) a stride-2 slice of the innermost axis does not vectorise
   (features of one 96x336 frame 1.70 -> 1.32 ms); batched, the same speed."""
-  c_in, h, w = x_CxHxWxB.shape[:3]
-  h2, w2 = h // 2, w // 2
-  xp = _pad_hw(x_CxHxWxB)
-  planes = [[xp[:, a::2, b::2] for b in range(2)] for a in range(2)]   # [row parity][column parity]
+  c_in, h2, w2 = x_CxHxWxB.shape[0], x_CxHxWxB.shape[1] // 2, x_CxHxWxB.shape[2] // 2
+  tap = _plane_taps(_parity_planes(_pad_hw(x_CxHxWxB)), h2, w2)
   k_Ox3x3xI = jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2))
-
-  def tap(py, px, dy, dx, ci):
-    """xp[ci, py + dy + 2i, px + dx + 2j] over the pooled grid (i, j)."""
-    oy, ox = (py + dy) // 2, (px + dx) // 2
-    return planes[(py + dy) % 2][(px + dx) % 2][ci, oy:oy + h2, ox:ox + w2]
 
   def one_channel(_, kb):
     k_3x3xI, b = kb
-    phases = []
-    for py in range(2):
-      for px in range(2):
-        terms = [k_3x3xI[dy, dx, ci] * tap(py, px, dy, dx, ci)
-                 for dy in range(3) for dx in range(3) for ci in range(c_in)]
-        phases.append(_partial_sums(terms, n_acc))
-    m = jnp.maximum(jnp.maximum(phases[0], phases[1]), jnp.maximum(phases[2], phases[3]))
-    pooled = act(m + b)
+    phases = _pool_phases(tap, k_3x3xI, c_in, n_acc)
+    pooled = act(_max4(phases) + b)
     # Switches from the activated values, as the plain pool sees them (ties after the activation).
     v = [act(p + b) for p in phases]
     sw = jnp.where(v[0] == pooled, 0.0, jnp.where(v[1] == pooled, 1.0, jnp.where(v[2] == pooled, 2.0, 3.0)))
@@ -382,6 +401,52 @@ def encoder_tile(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Sequence[
   return out, {"switches": tuple(switches_c)}
 
 
+def encode_last_pool(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Sequence[Sequence[int]],
+                     activation: str, x_BxHxWx1: jax.Array, tile: int, n_acc: int = N_ACC) -> jax.Array:
+  """The encoder's last pooled maps only (B, h, w, C) NHWC, for encoding: equal to
+  `encoder_tile(...)[0]["pool{n}"]` tile by tile (the same channel arithmetic, no switches).
+
+  The tiles go through one `lax.scan` that carries a zero-bordered buffer per layer: each layer
+  writes its channels into the interior of its buffer, which is the next layer's padded input, so no
+  tile pads, and no tile zero-fills the outputs of its channel loops (per tile, `lax.map` and
+  `lax.scan` outputs start as zeros; these buffers are zeroed once per call): batch 128 on one
+  thread 124 -> 114 ms."""
+  b, h, w = x_BxHxWx1.shape[:3]
+  act = ACTIVATIONS[activation][0]
+  n = -(-b // tile)
+  x = jnp.concatenate([x_BxHxWx1, jnp.zeros((n * tile - b,) + x_BxHxWx1.shape[1:], x_BxHxWx1.dtype)])
+  shapes, pooled_after = [(x_BxHxWx1.shape[3], h, w)], []
+  for widths in stages:
+    for j, wd in enumerate(widths):
+      pool = j + 1 == len(widths)
+      h, w = (h // 2, w // 2) if pool else (h, w)
+      shapes.append((int(wd), h, w))
+      pooled_after.append(pool)
+  # full_like: the buffers vary over a shard_map axis as x does (data-parallel encoding).
+  buffers = tuple(jax.lax.full_like(x, 0, shape=(c, hh + 2, ww + 2, tile)) for c, hh, ww in shapes)
+
+  def layer(xp, kernel, bias, out, pool):
+    k_Ox3x3xI, bias = jnp.transpose(jnp.asarray(kernel), (3, 0, 1, 2)), jnp.asarray(bias)
+    c_out, hh, ww = out.shape[0], out.shape[1] - 2, out.shape[2] - 2
+    tap = _strided_taps(xp, hh, ww)
+
+    def one_channel(o, out):
+      k_3x3xI, b = k_Ox3x3xI[o], bias[o]
+      y = act(_max4(_pool_phases(tap, k_3x3xI, xp.shape[0], n_acc)) + b) if pool else _channel(xp, k_3x3xI, b, act, n_acc)
+      return jax.lax.dynamic_update_slice(out, y[None], (o, 1, 1, 0))
+
+    return jax.lax.fori_loop(0, c_out, one_channel, out)
+
+  def one_tile(bufs, x_tile):
+    bufs = [jax.lax.dynamic_update_slice(bufs[0], to_cmajor(x_tile), (0, 1, 1, 0))] + list(bufs[1:])
+    for i, ((kernel, bias), pool) in enumerate(zip(convs, pooled_after)):
+      bufs[i + 1] = layer(bufs[i], kernel, bias, bufs[i + 1], pool)
+    return tuple(bufs), from_cmajor(bufs[-1][:, 1:-1, 1:-1])
+
+  _, maps = jax.lax.scan(one_tile, buffers, x.reshape((n, tile) + x.shape[1:]))
+  return maps.reshape((n * tile,) + maps.shape[2:])[:b]
+
+
 def decoder_tile(deconvs: Sequence[tuple[jax.Array, jax.Array]], stages: Sequence[Sequence[int]],
                  activation: str, args_B, args_T) -> tuple[dict, dict]:
   """Unpool + 3x3 convs mirroring the encoder on one tile; the last conv has no activation.
@@ -425,5 +490,6 @@ def fast_is_better(stages: Sequence[Sequence[int]], image_hw=(96, 336), max_macs
   return narrow and int(image_hw[0]) * int(image_hw[1]) >= AUTO_MIN_PIXELS
 
 
-__all__ = ["conv3x3", "conv3x3_pool", "max_pool_with_switches", "unpool", "tiled", "encoder_tile", "decoder_tile",
+__all__ = ["conv3x3", "conv3x3_pool", "max_pool_with_switches", "unpool", "tiled", "encoder_tile", "encode_last_pool",
+           "decoder_tile",
            "conv_widths", "fast_is_better", "to_cmajor", "from_cmajor", "N_ACC"]
