@@ -217,7 +217,7 @@ def test_kernel_gradient_in_each_form(c_in, c_out):
   g = jnp.asarray(rng.standard_normal((c_out, 6, 10, 3)).astype(np.float32))
   conv = lambda k: jax.lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("CHWN", "HWIO", "CHWN"))
   (want,) = jax.vjp(conv, k)[1](g)
-  got = jax.jit(fast_conv._kernel_grad)(x, g)
+  got = jax.jit(fast_conv._kernel_grad)(x, fast_conv._pad_hw(g))
   np.testing.assert_allclose(got, want, atol=1e-5 * float(jnp.abs(want).max()))
 
 

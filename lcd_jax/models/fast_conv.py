@@ -97,7 +97,10 @@ def _channel(xp_CxHxWxB, k_3x3xI, b, act, n_acc):
 
 
 def _conv_scan(x_CxHxWxB, kernel_3x3xIxO, bias_O, act, n_acc):
-  xp = _pad_hw(x_CxHxWxB)
+  return _conv_scan_padded(_pad_hw(x_CxHxWxB), kernel_3x3xIxO, bias_O, act, n_acc)
+
+
+def _conv_scan_padded(xp, kernel_3x3xIxO, bias_O, act, n_acc):
   k_Ox3x3xI = jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2))
   _, y_OxHxWxB = jax.lax.scan(lambda _, kb: (None, _channel(xp, kb[0], kb[1], act, n_acc)), None, (k_Ox3x3xI, bias_O))
   return y_OxHxWxB
@@ -116,21 +119,24 @@ def _conv_fwd(x, kernel, bias, activation, n_acc):
 def _conv_bwd(activation, n_acc, res, g_OxHxWxB):
   x, kernel, y = res
   d_act = ACTIVATIONS[activation][1]
-  gz = g_OxHxWxB if d_act is None else g_OxHxWxB * d_act(y)
+  # gz padded once, and only ever read padded (the loops below slice it): then its product and its
+  # padding are one pass (gz alone in memory, then padded, cost a third more).
+  gz_p = _pad_hw(g_OxHxWxB if d_act is None else g_OxHxWxB * d_act(y))
   c_in = x.shape[0]
   # Input gradient: the same kind of conv, of gz with the flipped, channel-swapped kernel.
   k_flip = jnp.transpose(kernel[::-1, ::-1], (0, 1, 3, 2))
-  gx = _conv_scan(gz, k_flip, jnp.zeros((c_in,), gz.dtype), ACTIVATIONS[None][0], n_acc)
-  gb = jnp.sum(gz, axis=tuple(range(1, gz.ndim)))
-  return gx, _kernel_grad(x, gz), gb
+  gx = _conv_scan_padded(gz_p, k_flip, jnp.zeros((c_in,), gz_p.dtype), ACTIVATIONS[None][0], n_acc)
+  gb = jnp.sum(gz_p, axis=tuple(range(1, gz_p.ndim)))   # the zero border adds nothing
+  return gx, _kernel_grad(x, gz_p), gb
 
 
 EIGEN_LANES = 8          # XLA's convolution (Eigen) is 2-3x faster when its output features are a multiple of this
 MAX_REDUCE_PAIRS = 32    # above this many (in, out) channel pairs the reductions' program grows too long
 
 
-def _kernel_grad(x_IxHxWxB, gz_OxHxWxB):
-  """(3, 3, C_in, C_out): sum over pixels and images of xp[i, y + dy, x + dx] * gz[o, y, x].
+def _kernel_grad(x_IxHxWxB, gzp_OxHxWxB):
+  """(3, 3, C_in, C_out): sum over pixels and images of xp[i, y + dy, x + dx] * gz[o, y, x], from
+  x and gz padded (as `_pad_hw`).
 
   As a convolution of x (C_in as batch, the images as features) with gz as an H x W kernel when
   C_out is a multiple of 8 lanes, or the same convolution with the roles swapped (gz as batch, x
@@ -138,7 +144,8 @@ def _kernel_grad(x_IxHxWxB, gz_OxHxWxB):
   (in, out) channel pair over (W, B), then H. Per layer of the default model (one thread, tile
   16): 2.3-7.0 ms instead of 7.3-19.3 (1-2-3 and 5-3-2-1 channels), 1.3 / 5.2 instead of 3.0 /
   12.1 ms (8 -> 5); the kernel gradient was 42% of a train step."""
-  c_in, c_out = x_IxHxWxB.shape[0], gz_OxHxWxB.shape[0]
+  c_in, c_out = x_IxHxWxB.shape[0], gzp_OxHxWxB.shape[0]
+  gz_OxHxWxB = gzp_OxHxWxB[:, 1:-1, 1:-1]
   conv = lambda a, b: jax.lax.conv_general_dilated(   # b in as HWIO explicitly (OHWI: a naive loop, 3.5x slower)
       a, jnp.transpose(b, (1, 2, 3, 0)), (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
   if c_out % EIGEN_LANES and c_in % EIGEN_LANES == 0:
@@ -152,7 +159,8 @@ def _kernel_grad(x_IxHxWxB, gz_OxHxWxB):
   def one_input_channel(_, xp_i):   # a scan step: xp stays one materialised array (fused into the
     sums = []                        # reductions, its producer, e.g. an unpool, ran 9 times: 3x slower)
     for o in range(c_out):
-      taps = tuple(xp_i[dy:dy + h, dx:dx + w] * gz_OxHxWxB[o] for dy in range(3) for dx in range(3))
+      g_o = gzp_OxHxWxB[o, 1:-1, 1:-1]   # sliced here, inside the loop, gz is only read padded
+      taps = tuple(xp_i[dy:dy + h, dx:dx + w] * g_o for dy in range(3) for dx in range(3))
       rows = jax.lax.reduce(taps, zeros, add, tuple(range(1, taps[0].ndim)))   # 9 x (H,): one pass
       sums.append(jnp.stack([jnp.sum(r) for r in rows]))
     return None, jnp.stack(sums)
