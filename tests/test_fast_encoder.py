@@ -208,17 +208,21 @@ def test_conv3x3_and_fused_pool_match_lax():
 
 
 @pytest.mark.parametrize("c_in,c_out", [(2, 3), (8, 5), (5, 8), (6, 7)])
-def test_kernel_gradient_in_each_form(c_in, c_out):
-  """`_kernel_grad` in all its forms (one reduction per channel pair; XLA's convolution with gz as
-  the kernel; the same with the roles swapped, taps flipped) equals the convolution's own VJP."""
+def test_kernel_and_bias_gradient_in_each_form(c_in, c_out):
+  """`_kernel_and_bias_grad` in all its forms (one reduction per channel pair; XLA's convolution
+  with gz as the kernel; the same with the roles swapped, taps flipped) equals the VJP of a
+  convolution plus bias."""
   rng = np.random.default_rng(c_in * 10 + c_out)
   x = jnp.asarray(rng.standard_normal((c_in, 6, 10, 3)).astype(np.float32))
   k = jnp.asarray(rng.standard_normal((3, 3, c_in, c_out)).astype(np.float32))
+  b = jnp.asarray(rng.standard_normal(c_out).astype(np.float32))
   g = jnp.asarray(rng.standard_normal((c_out, 6, 10, 3)).astype(np.float32))
-  conv = lambda k: jax.lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("CHWN", "HWIO", "CHWN"))
-  (want,) = jax.vjp(conv, k)[1](g)
-  got = jax.jit(fast_conv._kernel_grad)(x, fast_conv._pad_hw(g))
-  np.testing.assert_allclose(got, want, atol=1e-5 * float(jnp.abs(want).max()))
+  conv = lambda k, b: jax.lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)),
+                                                   dimension_numbers=("CHWN", "HWIO", "CHWN")) + b[:, None, None, None]
+  want_k, want_b = jax.vjp(conv, k, b)[1](g)
+  got_k, got_b = jax.jit(fast_conv._kernel_and_bias_grad)(x, fast_conv._pad_hw(g))
+  np.testing.assert_allclose(got_k, want_k, atol=1e-5 * float(jnp.abs(want_k).max()))
+  np.testing.assert_allclose(got_b, want_b, atol=1e-5 * float(jnp.abs(want_b).max()))
 
 
 def test_unpool_and_pool_gradients_match_switch_pool():

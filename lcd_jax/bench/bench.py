@@ -31,6 +31,7 @@ from lcd_jax.io_utils import atomic_write_json
 IMAGE_SIZE = (96, 336)
 ENCODE_BATCH = 256
 TRAIN_BATCH = 32      # configs/deconvnet_ae.py batch_size
+STEPS_PER_TIMING = 3  # train steps per timed call, dispatched back to back (JAX) / in turn (PyTorch)
 SEARCH_DIM = 200      # the default descriptor: 5 channels x lca_dim 40
 SEARCH_K = 10
 SEARCH_SIZES = (10_000, 100_000, 1_000_000)
@@ -164,7 +165,8 @@ def encode(ctx: Context) -> dict:
 def train_step(ctx: Context) -> dict:
   """One autoencoder step (MSE reconstruction, Adam) on a batch of 32, lcd_jax vs PyTorch: the
   step `lcd train` runs (with several devices, each takes its share of the batch: shard_map),
-  and the same step on one device."""
+  and the same step on one device. Timed over STEPS_PER_TIMING steps in a row, as `lcd train`
+  dispatches them (JAX queues the next step while one runs; PyTorch runs them in turn)."""
   import jax
   import ml_collections
   import optax
@@ -184,8 +186,9 @@ def train_step(ctx: Context) -> dict:
         TrainState.create(apply_fn=module.apply, params=variables["params"], tx=optax.adam(1e-3)), state_sharding)}
     batch = {"image": jax.device_put(images, batch_sharding)}
 
-    def run():
-      holder["state"], metrics = step(holder["state"], batch, rng)
+    def run():   # back to back, as `lcd train` runs them (it fetches metrics only to log)
+      for _ in range(STEPS_PER_TIMING):
+        holder["state"], metrics = step(holder["state"], batch, rng)
       metrics["loss"].block_until_ready()
     run()
     return run
@@ -204,20 +207,23 @@ def train_step(ctx: Context) -> dict:
     opt = torch.optim.Adam(ref.parameters(), lr=1e-3)
 
     def run_ref():
-      x = torch.from_numpy(images[:, None]).float() / 255.0
-      opt.zero_grad()
-      loss = torch.mean((ref(x) - x) ** 2)
-      loss.backward()
-      opt.step()
+      for _ in range(STEPS_PER_TIMING):
+        x = torch.from_numpy(images[:, None]).float() / 255.0
+        opt.zero_grad()
+        loss = torch.mean((ref(x) - x) ** 2)
+        loss.backward()
+        opt.step()
 
     run_ref()
     fns["reference"] = run_ref
-  t = _alternate(fns, ctx.repeats(7, 3), per_round=ctx.repeats(2, 1))
-  out["images_per_s"] = TRAIN_BATCH / t["lcd_jax"]
+  t = _alternate(fns, ctx.repeats(5, 2))
+  out["steps_per_timing"] = STEPS_PER_TIMING
+  per_s = lambda k: STEPS_PER_TIMING * TRAIN_BATCH / t[k]
+  out["images_per_s"] = per_s("lcd_jax")
   if "one_device" in t:
-    out["one_device_images_per_s"] = TRAIN_BATCH / t["one_device"]
+    out["one_device_images_per_s"] = per_s("one_device")
   if "reference" in t:
-    out["reference_images_per_s"] = TRAIN_BATCH / t["reference"]
+    out["reference_images_per_s"] = per_s("reference")
     out["ratio"] = out["images_per_s"] / out["reference_images_per_s"]
   return {"train_step": out}
 

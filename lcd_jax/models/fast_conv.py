@@ -126,17 +126,16 @@ def _conv_bwd(activation, n_acc, res, g_OxHxWxB):
   # Input gradient: the same kind of conv, of gz with the flipped, channel-swapped kernel.
   k_flip = jnp.transpose(kernel[::-1, ::-1], (0, 1, 3, 2))
   gx = _conv_scan_padded(gz_p, k_flip, jnp.zeros((c_in,), gz_p.dtype), ACTIVATIONS[None][0], n_acc)
-  gb = jnp.sum(gz_p, axis=tuple(range(1, gz_p.ndim)))   # the zero border adds nothing
-  return gx, _kernel_grad(x, gz_p), gb
+  return (gx,) + _kernel_and_bias_grad(x, gz_p)
 
 
 EIGEN_LANES = 8          # XLA's convolution (Eigen) is 2-3x faster when its output features are a multiple of this
 MAX_REDUCE_PAIRS = 32    # above this many (in, out) channel pairs the reductions' program grows too long
 
 
-def _kernel_grad(x_IxHxWxB, gzp_OxHxWxB):
+def _kernel_and_bias_grad(x_IxHxWxB, gzp_OxHxWxB):
   """(3, 3, C_in, C_out): sum over pixels and images of xp[i, y + dy, x + dx] * gz[o, y, x], from
-  x and gz padded (as `_pad_hw`).
+  x and gz padded (as `_pad_hw`); and (C_out,): the sum of gz (in the same pass where it can).
 
   As a convolution of x (C_in as batch, the images as features) with gz as an H x W kernel when
   C_out is a multiple of 8 lanes, or the same convolution with the roles swapped (gz as batch, x
@@ -146,27 +145,35 @@ def _kernel_grad(x_IxHxWxB, gzp_OxHxWxB):
   12.1 ms (8 -> 5); the kernel gradient was 42% of a train step."""
   c_in, c_out = x_IxHxWxB.shape[0], gzp_OxHxWxB.shape[0]
   gz_OxHxWxB = gzp_OxHxWxB[:, 1:-1, 1:-1]
-  conv = lambda a, b: jax.lax.conv_general_dilated(   # b in as HWIO explicitly (OHWI: a naive loop, 3.5x slower)
-      a, jnp.transpose(b, (1, 2, 3, 0)), (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  conv = lambda a, b: jax.lax.conv_general_dilated(   # b as OHWI: XLA lays it out for Eigen itself
+      a, b, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "OHWI", "NHWC"))
   if c_out % EIGEN_LANES and c_in % EIGEN_LANES == 0:
-    return jnp.transpose(conv(gz_OxHxWxB, x_IxHxWxB)[:, ::-1, ::-1, :], (1, 2, 3, 0))
-  if c_out % EIGEN_LANES == 0 or c_in * c_out > MAX_REDUCE_PAIRS:
-    return jnp.transpose(conv(x_IxHxWxB, gz_OxHxWxB), (1, 2, 0, 3))
-  h, w = gz_OxHxWxB.shape[1:3]
-  zeros = (jnp.zeros((), gz_OxHxWxB.dtype),) * 9
+    gk = jnp.transpose(conv(gz_OxHxWxB, x_IxHxWxB)[:, ::-1, ::-1, :], (1, 2, 3, 0))
+  elif c_out % EIGEN_LANES == 0 or c_in * c_out > MAX_REDUCE_PAIRS:
+    gk = jnp.transpose(conv(x_IxHxWxB, gz_OxHxWxB), (1, 2, 0, 3))
+  else:
+    return _reduced_kernel_and_bias_grad(x_IxHxWxB, gzp_OxHxWxB)
+  return gk, jnp.sum(gzp_OxHxWxB, axis=tuple(range(1, gzp_OxHxWxB.ndim)))   # the zero border adds nothing
+
+
+def _reduced_kernel_and_bias_grad(x_IxHxWxB, gzp_OxHxWxB):
+  """`_kernel_and_bias_grad` as one 10-output reduction per (in, out) channel pair: the 9 taps and
+  (for the first input channel) the sum of gz."""
+  c_in, c_out = x_IxHxWxB.shape[0], gzp_OxHxWxB.shape[0]
+  h, w = gzp_OxHxWxB.shape[1] - 2, gzp_OxHxWxB.shape[2] - 2
   add = lambda a, b: tuple(ai + bi for ai, bi in zip(a, b))
 
-  def one_input_channel(_, xp_i):   # a scan step: xp stays one materialised array (fused into the
-    sums = []                        # reductions, its producer, e.g. an unpool, ran 9 times: 3x slower)
+  def one_input_channel(first, xp_i):   # a scan step: xp stays one materialised array (fused into
+    sums = []                            # the reductions, its producer, e.g. an unpool, ran 9 times: 3x slower)
     for o in range(c_out):
       g_o = gzp_OxHxWxB[o, 1:-1, 1:-1]   # sliced here, inside the loop, gz is only read padded
-      taps = tuple(xp_i[dy:dy + h, dx:dx + w] * g_o for dy in range(3) for dx in range(3))
-      rows = jax.lax.reduce(taps, zeros, add, tuple(range(1, taps[0].ndim)))   # 9 x (H,): one pass
+      ops = tuple(xp_i[dy:dy + h, dx:dx + w] * g_o for dy in range(3) for dx in range(3)) + (g_o * first,)
+      rows = jax.lax.reduce(ops, (jnp.zeros((), g_o.dtype),) * 10, add, tuple(range(1, g_o.ndim)))   # 10 x (H,)
       sums.append(jnp.stack([jnp.sum(r) for r in rows]))
-    return None, jnp.stack(sums)
+    return jnp.zeros_like(first), jnp.stack(sums)
 
-  _, sums = jax.lax.scan(one_input_channel, None, _pad_hw(x_IxHxWxB))   # (C_in, C_out, 9)
-  return jnp.transpose(sums.reshape(c_in, c_out, 3, 3), (2, 3, 0, 1))
+  _, sums = jax.lax.scan(one_input_channel, jnp.ones((), gzp_OxHxWxB.dtype), _pad_hw(x_IxHxWxB))   # (C_in, C_out, 10)
+  return jnp.transpose(sums[:, :, :9].reshape(c_in, c_out, 3, 3), (2, 3, 0, 1)), sums[0, :, 9]
 
 
 _conv.defvjp(_conv_fwd, _conv_bwd)
