@@ -145,8 +145,9 @@ def _kernel_and_bias_grad(x_IxHxWxB, gzp_OxHxWxB):
   12.1 ms (8 -> 5); the kernel gradient was 42% of a train step."""
   c_in, c_out = x_IxHxWxB.shape[0], gzp_OxHxWxB.shape[0]
   gz_OxHxWxB = gzp_OxHxWxB[:, 1:-1, 1:-1]
-  conv = lambda a, b: jax.lax.conv_general_dilated(   # b as OHWI: XLA lays it out for Eigen itself
-      a, b, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "OHWI", "NHWC"))
+  conv = lambda a, b: jax.lax.conv_general_dilated(   # b in as HWIO explicitly: as OHWI, inside a tile
+      a, jnp.transpose(b, (1, 2, 3, 0)), (1, 1), ((1, 1), (1, 1)),   # loop, XLA emits a naive loop 2-3.5x slower
+      dimension_numbers=("NHWC", "HWIO", "NHWC"))
   if c_out % EIGEN_LANES and c_in % EIGEN_LANES == 0:
     gk = jnp.transpose(conv(gz_OxHxWxB, x_IxHxWxB)[:, ::-1, ::-1, :], (1, 2, 3, 0))
   elif c_out % EIGEN_LANES == 0 or c_in * c_out > MAX_REDUCE_PAIRS:
