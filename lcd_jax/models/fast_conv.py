@@ -139,8 +139,8 @@ def _kernel_and_bias_grad(x_IxHxWxB, gzp_OxHxWxB):
 
   As a convolution of x (C_in as batch, the images as features) with gz as an H x W kernel when
   C_out is a multiple of 8 lanes, or the same convolution with the roles swapped (gz as batch, x
-  as kernel: the taps come out flipped) when C_in is; otherwise, as one 9-output reduction per
-  (in, out) channel pair over (W, B), then H. Per layer of the default model (one thread, tile
+  as kernel: the taps come out flipped) when C_in is; otherwise, as one 10-output reduction (9
+  taps, the bias) per (in, out) channel pair over (W, B), then H. Per layer of the default model (one thread, tile
   16): 2.3-7.0 ms instead of 7.3-19.3 (1-2-3 and 5-3-2-1 channels), 1.3 / 5.2 instead of 3.0 /
   12.1 ms (8 -> 5); the kernel gradient was 42% of a train step."""
   c_in, c_out = x_IxHxWxB.shape[0], gzp_OxHxWxB.shape[0]
@@ -425,12 +425,14 @@ def encode_last_pool(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Seque
   The tiles go through one `lax.scan` that carries a zero-bordered buffer per layer: each layer
   writes its channels into the interior of its buffer, which is the next layer's padded input, so no
   tile pads, and no tile zero-fills the outputs of its channel loops (per tile, `lax.map` and
-  `lax.scan` outputs start as zeros; these buffers are zeroed once per call): batch 128 on one
-  thread 124 -> 114 ms."""
+  `lax.scan` outputs start as zeros; these buffers are zeroed once per call), and the pooled convs
+  read their taps as strided slices of it (no parity planes to copy): batch 128 on one thread
+  116 -> 108 ms."""
   b, h, w = x_BxHxWx1.shape[:3]
   act = ACTIVATIONS[activation][0]
   n = -(-b // tile)
-  x = jnp.concatenate([x_BxHxWx1, jnp.zeros((n * tile - b,) + x_BxHxWx1.shape[1:], x_BxHxWx1.dtype)])
+  x = x_BxHxWx1 if n * tile == b else jnp.concatenate(
+      [x_BxHxWx1, jnp.zeros((n * tile - b,) + x_BxHxWx1.shape[1:], x_BxHxWx1.dtype)])
   shapes, pooled_after = [(x_BxHxWx1.shape[3], h, w)], []
   for widths in stages:
     for j, wd in enumerate(widths):
