@@ -443,8 +443,10 @@ def encode_last_pool(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Seque
   # full_like: the buffers vary over a shard_map axis as x does (data-parallel encoding).
   buffers = tuple(jax.lax.full_like(x, 0, shape=(c, hh + 2, ww + 2, tile)) for c, hh, ww in shapes)
 
-  def layer(xp, kernel, bias, out, pool):
-    k_Ox3x3xI, bias = jnp.transpose(jnp.asarray(kernel), (3, 0, 1, 2)), jnp.asarray(bias)
+  # (O, 3, 3, I) kernels and biases once, outside the loop over tiles.
+  weights = [(jnp.transpose(jnp.asarray(k), (3, 0, 1, 2)), jnp.asarray(bias)) for k, bias in convs]
+
+  def layer(xp, k_Ox3x3xI, bias, out, pool):
     c_out, hh, ww = out.shape[0], out.shape[1] - 2, out.shape[2] - 2
     tap = _strided_taps(xp, hh, ww)
 
@@ -457,8 +459,8 @@ def encode_last_pool(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Seque
 
   def one_tile(bufs, x_tile):
     bufs = [jax.lax.dynamic_update_slice(bufs[0], to_cmajor(x_tile), (0, 1, 1, 0))] + list(bufs[1:])
-    for i, ((kernel, bias), pool) in enumerate(zip(convs, pooled_after)):
-      bufs[i + 1] = layer(bufs[i], kernel, bias, bufs[i + 1], pool)
+    for i, ((k_Ox3x3xI, bias), pool) in enumerate(zip(weights, pooled_after)):
+      bufs[i + 1] = layer(bufs[i], k_Ox3x3xI, bias, bufs[i + 1], pool)
     return tuple(bufs), from_cmajor(bufs[-1][:, 1:-1, 1:-1])
 
   _, maps = jax.lax.scan(one_tile, buffers, x.reshape((n, tile) + x.shape[1:]))
