@@ -207,6 +207,41 @@ def test_conv3x3_and_fused_pool_match_lax():
   np.testing.assert_array_equal(fast_conv.from_cmajor(sw), sw_ref)
 
 
+def test_padded_convs_chain_like_lax():
+  """Two `conv3x3_padded` in a row (no pad between) equal two lax convs: the output's border is
+  zero, and the gradients (input, both kernels and biases) are the true ones, although each op
+  drops its output border's cotangent and returns a zero one for its input border."""
+  rng = np.random.default_rng(3)
+  x = jnp.asarray(rng.standard_normal((2, 6, 8, 3)).astype(np.float32))   # (C, H, W, B)
+  ks = [jnp.asarray(rng.standard_normal((3, 3, ci, co)).astype(np.float32)) for ci, co in [(2, 3), (3, 5)]]
+  bs = [jnp.asarray(rng.standard_normal(co).astype(np.float32)) for co in (3, 5)]
+
+  def ref(x, ks, bs):
+    for k, b in zip(ks, bs):
+      x = jax.nn.elu(jax.lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)),
+                                                  dimension_numbers=("CHWN", "HWIO", "CHWN")) + b[:, None, None, None])
+    return x
+
+  def fast(x, ks, bs):
+    xp = fast_conv._pad_hw(x)
+    for k, b in zip(ks, bs):
+      xp = fast_conv.conv3x3_padded(xp, k, b, "elu")
+    return xp
+
+  yp = jax.jit(fast)(x, ks, bs)
+  assert yp.shape == (5, 8, 10, 3)
+  np.testing.assert_array_equal(yp[:, [0, -1]], 0.0)
+  np.testing.assert_array_equal(yp[:, :, [0, -1]], 0.0)
+  np.testing.assert_allclose(yp[:, 1:-1, 1:-1], ref(x, ks, bs), atol=ATOL)
+  g = jnp.asarray(rng.standard_normal((5, 6, 8, 3)).astype(np.float32))
+  want = jax.vjp(ref, x, ks, bs)[1](g)
+  got = jax.vjp(lambda *a: fast(*a)[:, 1:-1, 1:-1], x, ks, bs)[1](g)
+  for w_, g_ in zip(jax.tree.leaves(want), jax.tree.leaves(got)):
+    np.testing.assert_allclose(g_, w_, atol=1e-4 * float(jnp.abs(w_).max()))
+  with pytest.raises(ValueError, match="conv3x3_padded takes one"):
+    fast_conv.conv3x3_padded(x[0], ks[0], bs[0], "elu")
+
+
 @pytest.mark.parametrize("c_in,c_out", [(2, 3), (8, 5), (5, 8), (6, 7)])
 def test_kernel_and_bias_gradient_in_each_form(c_in, c_out):
   """`_kernel_and_bias_grad` in all its forms (one reduction per channel pair; XLA's convolution
@@ -220,7 +255,7 @@ def test_kernel_and_bias_gradient_in_each_form(c_in, c_out):
   conv = lambda k, b: jax.lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)),
                                                    dimension_numbers=("CHWN", "HWIO", "CHWN")) + b[:, None, None, None]
   want_k, want_b = jax.vjp(conv, k, b)[1](g)
-  got_k, got_b = jax.jit(fast_conv._kernel_and_bias_grad)(x, fast_conv._pad_hw(g))
+  got_k, got_b = jax.jit(fast_conv._kernel_and_bias_grad)(fast_conv._pad_hw(x), fast_conv._pad_hw(g))
   np.testing.assert_allclose(got_k, want_k, atol=1e-5 * float(jnp.abs(want_k).max()))
   np.testing.assert_allclose(got_b, want_b, atol=1e-5 * float(jnp.abs(want_b).max()))
 

@@ -5,11 +5,13 @@ machine's peak. Here a stage is kept as one (C, H, W, B) array per batch tile
 (B = up to 16 images, innermost, so every pixel is one or two SIMD vectors), and
 a 3x3 convolution is, for each output channel, a sum of 9 x C_in shifted slices
 times scalar weights: one vectorised loop with fused multiply-adds. The output
-channels are the iterations of a `lax.scan`, which is what keeps XLA from
-fusing a layer into each of its consumers (recomputing it up to 9 times) and
-lets each channel be written in place. Partial sums are kept in `n_acc`
-accumulators so the adds do not wait on each other. Tiles of the batch go
-through `lax.map`, so one tile's activations stay in cache.
+channels are the iterations of a loop (`lax.fori_loop` / `lax.scan`), which is
+what keeps XLA from fusing a layer into each of its consumers (recomputing it up
+to 9 times) and lets each channel be written in place, into the interior of a
+zero-bordered tile: the next layer's padded input, with no pad pass between.
+Partial sums are kept in `n_acc` accumulators so the adds do not wait on each
+other. Tiles of the batch go through `lax.map`, so one tile's activations stay
+in cache.
 
 The numbers equal `nn.Conv` / `nn.ConvTranspose` (stride 1, SAME) up to float
 summation order; pooling switches and their gradient routing equal
@@ -96,44 +98,75 @@ def _channel(xp_CxHxWxB, k_3x3xI, b, act, n_acc):
   return act(_partial_sums(terms, n_acc) + b)
 
 
-def _conv_scan(x_CxHxWxB, kernel_3x3xIxO, bias_O, act, n_acc):
-  return _conv_scan_padded(_pad_hw(x_CxHxWxB), kernel_3x3xIxO, bias_O, act, n_acc)
-
-
 def _conv_scan_padded(xp, kernel_3x3xIxO, bias_O, act, n_acc):
   k_Ox3x3xI = jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2))
   _, y_OxHxWxB = jax.lax.scan(lambda _, kb: (None, _channel(xp, kb[0], kb[1], act, n_acc)), None, (k_Ox3x3xI, bias_O))
   return y_OxHxWxB
 
 
+def _interior(xp):
+  return xp[:, 1:-1, 1:-1]
+
+
+def _channels_into(xp, k_Ox3x3xI, bias_O, out, act, n_acc, pool=False):
+  """Every output channel of the 3x3 conv of the padded input xp (2x2 max-pooled if `pool`), plus
+  bias, then act, written into the interior of `out` ((O, h + 2, w + 2, B), zero border): the next
+  layer's padded input, with no pad pass between the two. A `fori_loop` over the channels."""
+  hh, ww = out.shape[1] - 2, out.shape[2] - 2
+  tap = _strided_taps(xp, hh, ww)
+  k_Ox3x3xI, bias_O = jnp.asarray(k_Ox3x3xI), jnp.asarray(bias_O)   # indexed by the loop's counter
+
+  def one_channel(o, out):
+    k_3x3xI, b = k_Ox3x3xI[o], bias_O[o]
+    y = act(_max4(_pool_phases(tap, k_3x3xI, xp.shape[0], n_acc)) + b) if pool else _channel(xp, k_3x3xI, b, act, n_acc)
+    return jax.lax.dynamic_update_slice(out, y[None], (o, 1, 1, 0))
+
+  return jax.lax.fori_loop(0, out.shape[0], one_channel, out)
+
+
+def _conv_into_border(xp, kernel_3x3xIxO, bias_O, act, n_acc):
+  # full_like: the buffer varies over a shard_map axis as xp does (data-parallel steps).
+  out = jax.lax.full_like(xp, 0, shape=(kernel_3x3xIxO.shape[-1], xp.shape[1], xp.shape[2], xp.shape[3]))
+  return _channels_into(xp, jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2)), bias_O, out, act, n_acc)
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
-def _conv(x, kernel, bias, activation, n_acc):
-  return _conv_scan(x, kernel, bias, ACTIVATIONS[activation][0], n_acc)
+def _conv_padded(xp, kernel, bias, activation, n_acc):
+  return _conv_into_border(xp, kernel, bias, ACTIVATIONS[activation][0], n_acc)
 
 
-def _conv_fwd(x, kernel, bias, activation, n_acc):
-  y = _conv_scan(x, kernel, bias, ACTIVATIONS[activation][0], n_acc)
-  return y, (x, kernel, y)
+def _conv_padded_fwd(xp, kernel, bias, activation, n_acc):
+  yp = _conv_into_border(xp, kernel, bias, ACTIVATIONS[activation][0], n_acc)
+  return yp, (xp, kernel, yp)
 
 
-def _conv_bwd(activation, n_acc, res, g_OxHxWxB):
-  x, kernel, y = res
+def _conv_padded_bwd(activation, n_acc, res, g_p):
+  xp, kernel, yp = res
+  # The output's border is constant (zero): its cotangent is dropped.
+  return _conv_backward(activation, n_acc, xp, kernel, _interior(yp), _interior(g_p))
+
+
+def _conv_backward(activation, n_acc, xp, kernel, y, g_OxHxWxB):
+  """(cotangent of the padded input xp, zero on its border; kernel gradient; bias gradient) of
+  act(conv(xp) + b) = y, given the output's cotangent g."""
   d_act = ACTIVATIONS[activation][1]
   # gz padded once, and only ever read padded (the loops below slice it): then its product and its
-  # padding are one pass (gz alone in memory, then padded, cost a third more).
-  gz_p = _pad_hw(g_OxHxWxB if d_act is None else g_OxHxWxB * d_act(y))
-  c_in = x.shape[0]
-  # Input gradient: the same kind of conv, of gz with the flipped, channel-swapped kernel.
+  # padding are one pass (gz alone in memory, then padded, cost a third more). The barrier keeps it
+  # one materialised array: else XLA recomputes g * d_act(y) inside consumers it fuses into (the
+  # Eigen operands' transposes: 1.0 instead of 0.6 ms at 8 x 48 x 168 x 16).
+  gz_p = jax.lax.optimization_barrier(_pad_hw(g_OxHxWxB if d_act is None else g_OxHxWxB * d_act(y)))
+  # Input gradient: the same kind of conv, of gz with the flipped, channel-swapped kernel, written
+  # into a zero-bordered tile: the cotangent of xp's interior (xp's border is zero by contract).
   k_flip = jnp.transpose(kernel[::-1, ::-1], (0, 1, 3, 2))
-  gx = _conv_scan_padded(gz_p, k_flip, jnp.zeros((c_in,), gz_p.dtype), ACTIVATIONS[None][0], n_acc)
-  return (gx,) + _kernel_and_bias_grad(x, gz_p)
+  gx_p = _conv_into_border(gz_p, k_flip, jnp.zeros((xp.shape[0],), gz_p.dtype), ACTIVATIONS[None][0], n_acc)
+  return (gx_p,) + _kernel_and_bias_grad(xp, gz_p)
 
 
 EIGEN_LANES = 8          # XLA's convolution (Eigen) is 2-3x faster when its output features are a multiple of this
 MAX_REDUCE_PAIRS = 32    # above this many (in, out) channel pairs the reductions' program grows too long
 
 
-def _kernel_and_bias_grad(x_IxHxWxB, gzp_OxHxWxB):
+def _kernel_and_bias_grad(xp_IxHxWxB, gzp_OxHxWxB):
   """(3, 3, C_in, C_out): sum over pixels and images of xp[i, y + dy, x + dx] * gz[o, y, x], from
   x and gz padded (as `_pad_hw`); and (C_out,): the sum of gz (in the same pass where it can).
 
@@ -143,24 +176,24 @@ def _kernel_and_bias_grad(x_IxHxWxB, gzp_OxHxWxB):
   taps, the bias) per (in, out) channel pair over (W, B), then H. Per layer of the default model (one thread, tile
   16): 2.3-7.0 ms instead of 7.3-19.3 (1-2-3 and 5-3-2-1 channels), 1.3 / 5.2 instead of 3.0 /
   12.1 ms (8 -> 5); the kernel gradient was 42% of a train step."""
-  c_in, c_out = x_IxHxWxB.shape[0], gzp_OxHxWxB.shape[0]
+  c_in, c_out = xp_IxHxWxB.shape[0], gzp_OxHxWxB.shape[0]
   gz_OxHxWxB = gzp_OxHxWxB[:, 1:-1, 1:-1]
-  conv = lambda a, b: jax.lax.conv_general_dilated(   # b in as HWIO explicitly: as OHWI, inside a tile
-      a, jnp.transpose(b, (1, 2, 3, 0)), (1, 1), ((1, 1), (1, 1)),   # loop, XLA emits a naive loop 2-3.5x slower
+  conv = lambda a, b, pad: jax.lax.conv_general_dilated(   # b in as HWIO explicitly: as OHWI, inside a tile
+      a, jnp.transpose(b, (1, 2, 3, 0)), (1, 1), pad,        # loop, XLA emits a naive loop 2-3.5x slower
       dimension_numbers=("NHWC", "HWIO", "NHWC"))
   if c_out % EIGEN_LANES and c_in % EIGEN_LANES == 0:
-    gk = jnp.transpose(conv(gz_OxHxWxB, x_IxHxWxB)[:, ::-1, ::-1, :], (1, 2, 3, 0))
+    gk = jnp.transpose(conv(gz_OxHxWxB, _interior(xp_IxHxWxB), ((1, 1), (1, 1)))[:, ::-1, ::-1, :], (1, 2, 3, 0))
   elif c_out % EIGEN_LANES == 0 or c_in * c_out > MAX_REDUCE_PAIRS:
-    gk = jnp.transpose(conv(x_IxHxWxB, gz_OxHxWxB), (1, 2, 0, 3))
+    gk = jnp.transpose(conv(xp_IxHxWxB, gz_OxHxWxB, ((0, 0), (0, 0))), (1, 2, 0, 3))
   else:
-    return _reduced_kernel_and_bias_grad(x_IxHxWxB, gzp_OxHxWxB)
+    return _reduced_kernel_and_bias_grad(xp_IxHxWxB, gzp_OxHxWxB)
   return gk, jnp.sum(gzp_OxHxWxB, axis=tuple(range(1, gzp_OxHxWxB.ndim)))   # the zero border adds nothing
 
 
-def _reduced_kernel_and_bias_grad(x_IxHxWxB, gzp_OxHxWxB):
+def _reduced_kernel_and_bias_grad(xp_IxHxWxB, gzp_OxHxWxB):
   """`_kernel_and_bias_grad` as one 10-output reduction per (in, out) channel pair: the 9 taps and
   (for the first input channel) the sum of gz."""
-  c_in, c_out = x_IxHxWxB.shape[0], gzp_OxHxWxB.shape[0]
+  c_in, c_out = xp_IxHxWxB.shape[0], gzp_OxHxWxB.shape[0]
   h, w = gzp_OxHxWxB.shape[1] - 2, gzp_OxHxWxB.shape[2] - 2
   add = lambda a, b: tuple(ai + bi for ai, bi in zip(a, b))
 
@@ -173,11 +206,28 @@ def _reduced_kernel_and_bias_grad(x_IxHxWxB, gzp_OxHxWxB):
       sums.append(jnp.stack([jnp.sum(r) for r in rows]))
     return jnp.zeros_like(first), jnp.stack(sums)
 
-  _, sums = jax.lax.scan(one_input_channel, jnp.ones((), gzp_OxHxWxB.dtype), _pad_hw(x_IxHxWxB))   # (C_in, C_out, 10)
+  _, sums = jax.lax.scan(one_input_channel, jnp.ones((), gzp_OxHxWxB.dtype), xp_IxHxWxB)   # (C_in, C_out, 10)
   return jnp.transpose(sums[:, :, :9].reshape(c_in, c_out, 3, 3), (2, 3, 0, 1)), sums[0, :, 9]
 
 
-_conv.defvjp(_conv_fwd, _conv_bwd)
+_conv_padded.defvjp(_conv_padded_fwd, _conv_padded_bwd)
+
+
+def _check(name, activation, x, even=False):
+  if x.ndim != 4 or (even and (x.shape[1] % 2 or x.shape[2] % 2)):
+    raise ValueError(f"{name} takes one (C, H, W, B) tile{' with even H and W' if even else ''}, got shape {x.shape}")
+  if activation not in ACTIVATIONS:
+    raise ValueError(f"activation {activation!r}: use one of {', '.join(str(a) for a in ACTIVATIONS)}")
+
+
+def conv3x3_padded(xp_CxHxWxB: jax.Array, kernel_3x3xIxO: jax.Array, bias_O: jax.Array,
+                   activation: str | None = None, n_acc: int = N_ACC) -> jax.Array:
+  """`conv3x3` from and to zero-bordered tiles: xp is (C_in, H + 2, W + 2, B) with the input in
+  its interior and zeros around it; returns (C_out, H + 2, W + 2, B), the output in the interior, a
+  zero border: the next conv's padded input as it is (no pad pass between two convs). Its gradient
+  holds both borders constant: the output border's cotangent is dropped, the input border's is zero."""
+  _check("conv3x3_padded", activation, xp_CxHxWxB)
+  return _conv_padded(xp_CxHxWxB, kernel_3x3xIxO, bias_O, activation, n_acc)
 
 
 def conv3x3(x_CxHxWxB: jax.Array, kernel_3x3xIxO: jax.Array, bias_O: jax.Array,
@@ -186,13 +236,10 @@ def conv3x3(x_CxHxWxB: jax.Array, kernel_3x3xIxO: jax.Array, bias_O: jax.Array,
   `nn.ConvTranspose(O, (3, 3), padding="SAME")` with the same kernel), then the named activation.
 
   x is one batch tile, (C_in, H, W, B). Its gradient is written out (custom VJP): the input
-  gradient is another shifted-slice conv, the kernel gradient one XLA convolution; differentiating
-  the scan itself was 2x slower than XLA's plain convolution."""
-  if x_CxHxWxB.ndim != 4:
-    raise ValueError(f"conv3x3 takes one (C, H, W, B) tile, got shape {x_CxHxWxB.shape}")
-  if activation not in ACTIVATIONS:
-    raise ValueError(f"activation {activation!r}: use one of {', '.join(str(a) for a in ACTIVATIONS)}")
-  return _conv(x_CxHxWxB, kernel_3x3xIxO, bias_O, activation, n_acc)
+  gradient is another shifted-slice conv, the kernel gradient reductions or one XLA convolution;
+  differentiating the channel loop itself was 2x slower than XLA's plain convolution."""
+  _check("conv3x3", activation, x_CxHxWxB)
+  return _interior(_conv_padded(_pad_hw(x_CxHxWxB), kernel_3x3xIxO, bias_O, activation, n_acc))
 
 
 def _parity_planes(xp_CxHxWxB):
@@ -227,17 +274,17 @@ def _max4(v):
   return jnp.maximum(jnp.maximum(v[0], v[1]), jnp.maximum(v[2], v[3]))
 
 
-def _conv_pool_scan(x_CxHxWxB, kernel_3x3xIxO, bias_O, act, n_acc):
-  """conv3x3 + act + 2x2 switch pool in one pass per output channel, without the full-size output:
-  the 4 window positions are 4 stride-2 convolutions, and as act is monotonic,
+def _conv_pool_scan(xp_CxHxWxB, kernel_3x3xIxO, bias_O, act, n_acc):
+  """conv3x3 + act + 2x2 switch pool of the padded input in one pass per output channel, without
+  the full-size output: the 4 window positions are 4 stride-2 convolutions, and as act is monotonic,
   max_i act(a_i + b) = act(max_i a_i + b) (exactly), so one activation per pooled value.
 
   The stride-2 taps are read from the padded input's four parity planes (rows and columns even /
   odd, split once before the channel loop), so every tap is a contiguous slice: with one image
   (B = 1, the online detector) a stride-2 slice of the innermost axis does not vectorise
   (features of one 96x336 frame 1.70 -> 1.32 ms); batched, the same speed."""
-  c_in, h2, w2 = x_CxHxWxB.shape[0], x_CxHxWxB.shape[1] // 2, x_CxHxWxB.shape[2] // 2
-  tap = _plane_taps(_parity_planes(_pad_hw(x_CxHxWxB)), h2, w2)
+  c_in, h2, w2 = xp_CxHxWxB.shape[0], (xp_CxHxWxB.shape[1] - 2) // 2, (xp_CxHxWxB.shape[2] - 2) // 2
+  tap = _plane_taps(_parity_planes(xp_CxHxWxB), h2, w2)
   k_Ox3x3xI = jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2))
 
   def one_channel(_, kb):
@@ -254,33 +301,37 @@ def _conv_pool_scan(x_CxHxWxB, kernel_3x3xIxO, bias_O, act, n_acc):
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
-def _conv_pool(x, kernel, bias, activation, n_acc):
-  return _conv_pool_scan(x, kernel, bias, ACTIVATIONS[activation][0], n_acc)
+def _conv_pool(xp, kernel, bias, activation, n_acc):
+  return _conv_pool_scan(xp, kernel, bias, ACTIVATIONS[activation][0], n_acc)
 
 
-def _conv_pool_fwd(x, kernel, bias, activation, n_acc):
+def _conv_pool_fwd(xp, kernel, bias, activation, n_acc):
   # Under differentiation: the full-size output is needed for the backward pass anyway.
-  y = _conv_scan(x, kernel, bias, ACTIVATIONS[activation][0], n_acc)
+  y = _conv_scan_padded(xp, kernel, bias, ACTIVATIONS[activation][0], n_acc)
   pooled, sw = _pool(y)
-  return (pooled, sw), (x, kernel, y, sw)
+  return (pooled, sw), (xp, kernel, y, sw)
 
 
 def _conv_pool_bwd(activation, n_acc, res, g):
-  x, kernel, y, sw = res
-  return _conv_bwd(activation, n_acc, (x, kernel, y), _unpool(g[0], sw))
+  xp, kernel, y, sw = res
+  return _conv_backward(activation, n_acc, xp, kernel, y, _unpool(g[0], sw))
 
 
 _conv_pool.defvjp(_conv_pool_fwd, _conv_pool_bwd)
 
 
+def conv3x3_pool_padded(xp_CxHxWxB: jax.Array, kernel_3x3xIxO: jax.Array, bias_O: jax.Array,
+                        activation: str | None = None, n_acc: int = N_ACC) -> tuple[jax.Array, jax.Array]:
+  """`conv3x3_pool` of a zero-bordered tile (as `conv3x3_padded` takes): (pooled, switches), unpadded."""
+  _check("conv3x3_pool_padded", activation, xp_CxHxWxB, even=True)   # H + 2 is even when H is
+  return _conv_pool(xp_CxHxWxB, kernel_3x3xIxO, bias_O, activation, n_acc)
+
+
 def conv3x3_pool(x_CxHxWxB: jax.Array, kernel_3x3xIxO: jax.Array, bias_O: jax.Array,
                  activation: str | None = None, n_acc: int = N_ACC) -> tuple[jax.Array, jax.Array]:
   """`max_pool_with_switches(conv3x3(x, kernel, bias, activation))`, fused when not differentiated."""
-  if x_CxHxWxB.ndim != 4 or x_CxHxWxB.shape[1] % 2 or x_CxHxWxB.shape[2] % 2:
-    raise ValueError(f"conv3x3_pool takes one (C, H, W, B) tile with even H and W, got {x_CxHxWxB.shape}")
-  if activation not in ACTIVATIONS:
-    raise ValueError(f"activation {activation!r}: use one of {', '.join(str(a) for a in ACTIVATIONS)}")
-  return _conv_pool(x_CxHxWxB, kernel_3x3xIxO, bias_O, activation, n_acc)
+  _check("conv3x3_pool", activation, x_CxHxWxB, even=True)
+  return _conv_pool(_pad_hw(x_CxHxWxB), kernel_3x3xIxO, bias_O, activation, n_acc)
 
 
 def _quarters(x_CxHxWxB):
@@ -397,19 +448,20 @@ def encoder_tile(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Sequence[
   """Conv stages with switch pooling on one tile. Returns (NHWC maps conv{n}, pool{s}, switches,
   {"switches": the switches in this module's (C, h, w, B) layout, for `decoder_tile`})."""
   out, switches, switches_c = {}, [], []
-  x = to_cmajor(x_BxHxWx1)
+  xp = _pad_hw(to_cmajor(x_BxHxWx1))   # every conv reads and writes zero-bordered tiles
   n = 0
   for s, widths in enumerate(stages):
     for j in range(len(widths)):
       kernel, bias = convs[n]
       n += 1
       if j + 1 < len(widths):
-        x = conv3x3(x, kernel, bias, activation)
-        out[f"conv{n}"] = from_cmajor(x)
+        xp = conv3x3_padded(xp, kernel, bias, activation)
+        out[f"conv{n}"] = from_cmajor(_interior(xp))
       else:
         # The full-size map is computed again only if someone uses it (else XLA drops it).
-        out[f"conv{n}"] = from_cmajor(conv3x3(x, kernel, bias, activation))
-        x, sw = conv3x3_pool(x, kernel, bias, activation)
+        out[f"conv{n}"] = from_cmajor(_interior(conv3x3_padded(xp, kernel, bias, activation)))
+        x, sw = conv3x3_pool_padded(xp, kernel, bias, activation)
+        xp = _pad_hw(x)
     switches_c.append(sw)
     switches.append(from_cmajor(sw))
     out[f"pool{s + 1}"] = from_cmajor(x)
@@ -446,21 +498,10 @@ def encode_last_pool(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Seque
   # (O, 3, 3, I) kernels and biases once, outside the loop over tiles.
   weights = [(jnp.transpose(jnp.asarray(k), (3, 0, 1, 2)), jnp.asarray(bias)) for k, bias in convs]
 
-  def layer(xp, k_Ox3x3xI, bias, out, pool):
-    c_out, hh, ww = out.shape[0], out.shape[1] - 2, out.shape[2] - 2
-    tap = _strided_taps(xp, hh, ww)
-
-    def one_channel(o, out):
-      k_3x3xI, b = k_Ox3x3xI[o], bias[o]
-      y = act(_max4(_pool_phases(tap, k_3x3xI, xp.shape[0], n_acc)) + b) if pool else _channel(xp, k_3x3xI, b, act, n_acc)
-      return jax.lax.dynamic_update_slice(out, y[None], (o, 1, 1, 0))
-
-    return jax.lax.fori_loop(0, c_out, one_channel, out)
-
   def one_tile(bufs, x_tile):
     bufs = [jax.lax.dynamic_update_slice(bufs[0], to_cmajor(x_tile), (0, 1, 1, 0))] + list(bufs[1:])
     for i, ((k_Ox3x3xI, bias), pool) in enumerate(zip(weights, pooled_after)):
-      bufs[i + 1] = layer(bufs[i], k_Ox3x3xI, bias, bufs[i + 1], pool)
+      bufs[i + 1] = _channels_into(bufs[i], k_Ox3x3xI, bias, bufs[i + 1], act, n_acc, pool)
     return tuple(bufs), from_cmajor(bufs[-1][:, 1:-1, 1:-1])
 
   _, maps = jax.lax.scan(one_tile, buffers, x.reshape((n, tile) + x.shape[1:]))
@@ -481,11 +522,13 @@ def decoder_tile(deconvs: Sequence[tuple[jax.Array, jax.Array]], stages: Sequenc
   for s in reversed(range(len(stages))):
     x = unpool(x, switches[s])
     out[f"unpool{len(stages) - s}"] = from_cmajor(x)
+    xp = _pad_hw(x)   # the stage's convs read and write zero-bordered tiles
     for _ in stages[s]:
       kernel, bias = deconvs[j]
       j += 1
-      x = conv3x3(x, kernel, bias, activation if j < n_total else None)
-      out[f"deconv{j}"] = from_cmajor(x)
+      xp = conv3x3_padded(xp, kernel, bias, activation if j < n_total else None)
+      out[f"deconv{j}"] = from_cmajor(_interior(xp))
+    x = _interior(xp)
   return out, {}
 
 
@@ -510,6 +553,6 @@ def fast_is_better(stages: Sequence[Sequence[int]], image_hw=(96, 336), max_macs
   return narrow and int(image_hw[0]) * int(image_hw[1]) >= AUTO_MIN_PIXELS
 
 
-__all__ = ["conv3x3", "conv3x3_pool", "max_pool_with_switches", "unpool", "tiled", "encoder_tile", "encode_last_pool",
+__all__ = ["conv3x3", "conv3x3_pool", "conv3x3_padded", "conv3x3_pool_padded", "max_pool_with_switches", "unpool", "tiled", "encoder_tile", "encode_last_pool",
            "decoder_tile",
            "conv_widths", "fast_is_better", "to_cmajor", "from_cmajor", "N_ACC"]
