@@ -27,7 +27,7 @@ from typing import Callable, Sequence
 import jax
 import jax.numpy as jnp
 
-N_ACC = 5  # independent partial sums per output (measured: 1 -> 1.45x slower, 3-5 best on AVX2)
+N_ACC = 4  # independent partial sums per output (measured: 1 -> 1.45x slower; 4 best in training, 3-5 alike encoding)
 
 
 def _exp_nonpos(x: jax.Array) -> jax.Array:
