@@ -126,7 +126,7 @@ def _channels_into(xp, k_Ox3x3xI, bias_O, out, act, n_acc, pool=False):
 
 def _conv_into_border(xp, kernel_3x3xIxO, bias_O, act, n_acc):
   # full_like: the buffer varies over a shard_map axis as xp does (data-parallel steps).
-  out = jax.lax.full_like(xp, 0, shape=(kernel_3x3xIxO.shape[-1], xp.shape[1], xp.shape[2], xp.shape[3]))
+  out = jax.lax.full_like(xp, 0, shape=(kernel_3x3xIxO.shape[-1],) + xp.shape[1:])
   return _channels_into(xp, jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2)), bias_O, out, act, n_acc)
 
 
@@ -177,7 +177,7 @@ def _kernel_and_bias_grad(xp_IxHxWxB, gzp_OxHxWxB):
   16): 2.3-7.0 ms instead of 7.3-19.3 (1-2-3 and 5-3-2-1 channels), 1.3 / 5.2 instead of 3.0 /
   12.1 ms (8 -> 5); the kernel gradient was 42% of a train step."""
   c_in, c_out = xp_IxHxWxB.shape[0], gzp_OxHxWxB.shape[0]
-  gz_OxHxWxB = gzp_OxHxWxB[:, 1:-1, 1:-1]
+  gz_OxHxWxB = _interior(gzp_OxHxWxB)
   conv = lambda a, b, pad: jax.lax.conv_general_dilated(   # b in as HWIO explicitly: as OHWI, inside a tile
       a, jnp.transpose(b, (1, 2, 3, 0)), (1, 1), pad,        # loop, XLA emits a naive loop 2-3.5x slower
       dimension_numbers=("NHWC", "HWIO", "NHWC"))
@@ -496,13 +496,13 @@ def encode_last_pool(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Seque
   buffers = tuple(jax.lax.full_like(x, 0, shape=(c, hh + 2, ww + 2, tile)) for c, hh, ww in shapes)
 
   # (O, 3, 3, I) kernels and biases once, outside the loop over tiles.
-  weights = [(jnp.transpose(jnp.asarray(k), (3, 0, 1, 2)), jnp.asarray(bias)) for k, bias in convs]
+  weights = [(jnp.transpose(k, (3, 0, 1, 2)), bias) for k, bias in convs]
 
   def one_tile(bufs, x_tile):
     bufs = [jax.lax.dynamic_update_slice(bufs[0], to_cmajor(x_tile), (0, 1, 1, 0))] + list(bufs[1:])
     for i, ((k_Ox3x3xI, bias), pool) in enumerate(zip(weights, pooled_after)):
       bufs[i + 1] = _channels_into(bufs[i], k_Ox3x3xI, bias, bufs[i + 1], act, n_acc, pool)
-    return tuple(bufs), from_cmajor(bufs[-1][:, 1:-1, 1:-1])
+    return tuple(bufs), from_cmajor(_interior(bufs[-1]))
 
   _, maps = jax.lax.scan(one_tile, buffers, x.reshape((n, tile) + x.shape[1:]))
   return maps.reshape((n * tile,) + maps.shape[2:])[:b]
