@@ -9,9 +9,11 @@ channels are the iterations of a loop (`lax.fori_loop` / `lax.scan`), which is
 what keeps XLA from fusing a layer into each of its consumers (recomputing it up
 to 9 times) and lets each channel be written in place, into the interior of a
 zero-bordered tile: the next layer's padded input, with no pad pass between.
-Partial sums are kept in `n_acc` accumulators so the adds do not wait on each
-other. Tiles of the batch go through `lax.map`, so one tile's activations stay
-in cache.
+Those tiles start unfilled (`empty_buffer`: XLA:CPU would zero-fill a loop's
+carry first, a pass over memory that cost 6-9% of a two-device train step);
+only their borders are written before the loop. Partial sums are kept in
+`n_acc` accumulators so the adds do not wait on each other. Tiles of the batch
+go through `lax.map`, so one tile's activations stay in cache.
 
 The numbers equal `nn.Conv` / `nn.ConvTranspose` (stride 1, SAME) up to float
 summation order; pooling switches and their gradient routing equal
@@ -26,6 +28,8 @@ from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+
+from lcd_jax.models import empty_buffer
 
 N_ACC = 4  # independent partial sums per output (measured: 1 -> 1.45x slower; 4 best in training, 3-5 alike encoding)
 
@@ -98,35 +102,48 @@ def _channel(xp_CxHxWxB, k_3x3xI, b, act, n_acc):
   return act(_partial_sums(terms, n_acc) + b)
 
 
-def _conv_scan_padded(xp, kernel_3x3xIxO, bias_O, act, n_acc):
-  k_Ox3x3xI = jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2))
-  _, y_OxHxWxB = jax.lax.scan(lambda _, kb: (None, _channel(xp, kb[0], kb[1], act, n_acc)), None, (k_Ox3x3xI, bias_O))
-  return y_OxHxWxB
+def _bordered_buffer(like, shape):
+  """A (C, h + 2, w + 2, ...) array with a zero border, for a loop that then writes its interior
+  in full (`_channels_into`): the border is written, the interior left unfilled (`empty_buffer`)."""
+  out = empty_buffer.empty(like, shape)
+  c, hp, wp = shape[:3]
+  z = (0,) * (len(shape) - 3)
+  row, col = jnp.zeros((c, 1, wp) + shape[3:], out.dtype), jnp.zeros((c, hp, 1) + shape[3:], out.dtype)
+  for start, part in (((0, 0, 0), row), ((0, hp - 1, 0), row), ((0, 0, 0), col), ((0, 0, wp - 1), col)):
+    out = jax.lax.dynamic_update_slice(out, part, start + z)
+  return out
+
+
+def _conv_unpadded(xp, kernel_3x3xIxO, bias_O, act, n_acc):
+  """The conv of the padded input as one plain (O, H, W, B) array (no border)."""
+  out = empty_buffer.empty(xp, (kernel_3x3xIxO.shape[-1], xp.shape[1] - 2, xp.shape[2] - 2) + xp.shape[3:])
+  return _channels_into(xp, jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2)), bias_O, out, act, n_acc, border=0)
 
 
 def _interior(xp):
   return xp[:, 1:-1, 1:-1]
 
 
-def _channels_into(xp, k_Ox3x3xI, bias_O, out, act, n_acc, pool=False):
+def _channels_into(xp, k_Ox3x3xI, bias_O, out, act, n_acc, pool=False, border=1):
   """Every output channel of the 3x3 conv of the padded input xp (2x2 max-pooled if `pool`), plus
   bias, then act, written into the interior of `out` ((O, h + 2, w + 2, B), zero border): the next
-  layer's padded input, with no pad pass between the two. A `fori_loop` over the channels."""
-  hh, ww = out.shape[1] - 2, out.shape[2] - 2
+  layer's padded input, with no pad pass between the two (border=0: into all of an (O, h, w, B)
+  `out`). A `fori_loop` over the channels."""
+  hh, ww = out.shape[1] - 2 * border, out.shape[2] - 2 * border
   tap = _strided_taps(xp, hh, ww)
   k_Ox3x3xI, bias_O = jnp.asarray(k_Ox3x3xI), jnp.asarray(bias_O)   # indexed by the loop's counter
 
   def one_channel(o, out):
     k_3x3xI, b = k_Ox3x3xI[o], bias_O[o]
     y = act(_max4(_pool_phases(tap, k_3x3xI, xp.shape[0], n_acc)) + b) if pool else _channel(xp, k_3x3xI, b, act, n_acc)
-    return jax.lax.dynamic_update_slice(out, y[None], (o, 1, 1, 0))
+    return jax.lax.dynamic_update_slice(out, y[None], (o, border, border, 0))
 
   return jax.lax.fori_loop(0, out.shape[0], one_channel, out)
 
 
 def _conv_into_border(xp, kernel_3x3xIxO, bias_O, act, n_acc):
-  # full_like: the buffer varies over a shard_map axis as xp does (data-parallel steps).
-  out = jax.lax.full_like(xp, 0, shape=(kernel_3x3xIxO.shape[-1],) + xp.shape[1:])
+  # Made like xp: the buffer varies over a shard_map axis as xp does (data-parallel steps).
+  out = _bordered_buffer(xp, (kernel_3x3xIxO.shape[-1],) + xp.shape[1:])
   return _channels_into(xp, jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2)), bias_O, out, act, n_acc)
 
 
@@ -307,7 +324,7 @@ def _conv_pool(xp, kernel, bias, activation, n_acc):
 
 def _conv_pool_fwd(xp, kernel, bias, activation, n_acc):
   # Under differentiation: the full-size output is needed for the backward pass anyway.
-  y = _conv_scan_padded(xp, kernel, bias, ACTIVATIONS[activation][0], n_acc)
+  y = _conv_unpadded(xp, kernel, bias, ACTIVATIONS[activation][0], n_acc)
   pooled, sw = _pool(y)
   return (pooled, sw), (xp, kernel, y, sw)
 
@@ -477,9 +494,9 @@ def encode_last_pool(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Seque
   The tiles go through one `lax.scan` that carries a zero-bordered buffer per layer: each layer
   writes its channels into the interior of its buffer, which is the next layer's padded input, so no
   tile pads, and no tile zero-fills the outputs of its channel loops (per tile, `lax.map` and
-  `lax.scan` outputs start as zeros; these buffers are zeroed once per call), and the pooled convs
-  read their taps as strided slices of it (no parity planes to copy): batch 128 on one thread
-  116 -> 108 ms."""
+  `lax.scan` outputs start as zeros; these buffers are made once per call, their borders zeroed),
+  and the pooled convs read their taps as strided slices of it (no parity planes to copy): batch
+  128 on one thread 116 -> 108 ms."""
   b, h, w = x_BxHxWx1.shape[:3]
   act = ACTIVATIONS[activation][0]
   n = -(-b // tile)
@@ -492,8 +509,8 @@ def encode_last_pool(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Seque
       h, w = (h // 2, w // 2) if pool else (h, w)
       shapes.append((int(wd), h, w))
       pooled_after.append(pool)
-  # full_like: the buffers vary over a shard_map axis as x does (data-parallel encoding).
-  buffers = tuple(jax.lax.full_like(x, 0, shape=(c, hh + 2, ww + 2, tile)) for c, hh, ww in shapes)
+  # Made like x: the buffers vary over a shard_map axis as x does (data-parallel encoding).
+  buffers = tuple(_bordered_buffer(x, (c, hh + 2, ww + 2, tile)) for c, hh, ww in shapes)
 
   # (O, 3, 3, I) kernels and biases once, outside the loop over tiles.
   weights = [(jnp.transpose(k, (3, 0, 1, 2)), bias) for k, bias in convs]
