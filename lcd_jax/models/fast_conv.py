@@ -494,7 +494,7 @@ def encode_last_pool(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Seque
   The tiles go through one `lax.scan` that carries a zero-bordered buffer per layer: each layer
   writes its channels into the interior of its buffer, which is the next layer's padded input, so no
   tile pads, and no tile zero-fills the outputs of its channel loops (per tile, `lax.map` and
-  `lax.scan` outputs start as zeros; these buffers are made once per call, their borders zeroed),
+  `lax.scan` outputs start as zeros; these buffers are zeroed once per call),
   and the pooled convs read their taps as strided slices of it (no parity planes to copy): batch
   128 on one thread 116 -> 108 ms."""
   b, h, w = x_BxHxWx1.shape[:3]
@@ -509,8 +509,10 @@ def encode_last_pool(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Seque
       h, w = (h // 2, w // 2) if pool else (h, w)
       shapes.append((int(wd), h, w))
       pooled_after.append(pool)
-  # Made like x: the buffers vary over a shard_map axis as x does (data-parallel encoding).
-  buffers = tuple(_bordered_buffer(x, (c, hh + 2, ww + 2, tile)) for c, hh, ww in shapes)
+  # full_like: the buffers vary over a shard_map axis as x does (data-parallel encoding). Zeroed
+  # once per call, not `_bordered_buffer`: its handler would take x as an operand, so x (the
+  # converted input) would be materialised first: encode ~2% slower.
+  buffers = tuple(jax.lax.full_like(x, 0, shape=(c, hh + 2, ww + 2, tile)) for c, hh, ww in shapes)
 
   # (O, 3, 3, I) kernels and biases once, outside the loop over tiles.
   weights = [(jnp.transpose(k, (3, 0, 1, 2)), bias) for k, bias in convs]
