@@ -121,3 +121,14 @@ def test_a_corrupt_cached_library_is_rebuilt(monkeypatch, tmp_path):
   except OSError as e:   # only where this machine cannot compile at all
     pytest.skip(f"no C compiler here: {e}")
   assert path.read_bytes()[:4] == b"\x7fELF" or path.read_bytes()[:4] in (b"\xcf\xfa\xed\xfe", b"\xca\xfe\xba\xbe")
+
+
+def test_an_unwritable_cache_builds_for_the_process(monkeypatch, tmp_path):
+  blocker = tmp_path / "a-file"
+  blocker.write_text("not a folder")
+  monkeypatch.setenv("LCD_CACHE", str(blocker / "cache"))
+  try:
+    handler = empty_buffer._load_handler()
+  except OSError as e:
+    pytest.skip(f"no C compiler here: {e}")
+  assert handler is not None and blocker.read_text() == "not a folder"

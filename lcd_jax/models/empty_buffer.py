@@ -2,14 +2,15 @@
 
 JAX has no uninitialised array: on CPU `lax.empty` lowers to zeros, so a `fori_loop` that writes
 every element of its carry (the fast convolutions' channel loops) first pays for zero-filling it,
-one pass over memory per layer. With two devices sharing the memory bus that was 6-9% of a train
-step (`fast_conv`, measured in experiments/perf_issue7.md).
+one pass over memory per layer. With two devices sharing the memory bus that was ~7% of a train
+step (`lcd bench`: 3.15-3.20x PyTorch with zeros, 3.20-3.49x without; experiments/perf_issue7.md).
 
 `empty(like, shape)` is an XLA FFI call whose handler does nothing: XLA allocates the result's
 buffer and leaves it as it is. The handler (the C below, 20 lines) is compiled once with the
 system C compiler (`$CC`, else `cc`) against the FFI headers jaxlib ships
 (`jax.ffi.include_dir()`), into `$LCD_CACHE/native` (default `~/.cache/lcd_jax/native`; a
-temporary folder when the cache is off), keyed by the source, the jaxlib version and the machine.
+temporary folder when the cache is off or read-only), keyed by the source, the jaxlib version and
+the machine.
 
 `LCD_EMPTY_BUFFERS` chooses: `1` (default) the handler where it can be built and registered,
 else zeros (the same results, without the saving: no compiler, another OS, a GPU platform,
@@ -96,22 +97,31 @@ def _build(path: str) -> None:
     os.replace(out, path)
 
 
+def _build_private():
+  """A library for this process only (the loaded copy outlives its file)."""
+  with tempfile.TemporaryDirectory(prefix="lcd_native_") as tmp:
+    path = os.path.join(tmp, _library_name())
+    _build(path)
+    return ctypes.CDLL(path).lcd_empty
+
+
 def _load_handler():
-  """The compiled handler (a ctypes function), from the cache (rebuilt if it will not load)."""
+  """The compiled handler (a ctypes function), from the cache (rebuilt if it will not load), or
+  built for this process where the cache is off or cannot be written."""
   from lcd_jax.data.cache import cache_dir
   root = cache_dir()
-  if root is None:   # cache off: a library of this process only (the loaded copy outlives the file)
-    with tempfile.TemporaryDirectory(prefix="lcd_native_") as tmp:
-      path = os.path.join(tmp, _library_name())
-      _build(path)
-      return ctypes.CDLL(path).lcd_empty
+  if root is None:
+    return _build_private()
   path = os.path.join(root, "native", _library_name())
   if os.path.exists(path):
     try:
       return ctypes.CDLL(path).lcd_empty
     except (OSError, AttributeError):   # truncated or foreign: build it again
       pass
-  _build(path)
+  try:
+    _build(path)
+  except (PermissionError, FileExistsError, NotADirectoryError):   # a cache folder we cannot write
+    return _build_private()
   return ctypes.CDLL(path).lcd_empty
 
 
@@ -148,7 +158,10 @@ def describe() -> str:
 
 def empty(like: jax.Array, shape, dtype=None) -> jax.Array:
   """An array of `shape` (dtype: like's) whose elements are unspecified: the caller writes every
-  element before reading any. `like` places it (device, varying shard_map axes) as full_like does."""
+  element before reading any. `like` places it (device, varying shard_map axes) as full_like does,
+  and is the call's operand, so it is computed first: pass an array that is materialised anyway
+  (a loop's input), not one XLA would fuse into its consumers (encoding's converted input batch:
+  2% slower)."""
   dtype = like.dtype if dtype is None else dtype
   shape = tuple(int(d) for d in shape)
   fill = lambda value: (lambda x: jax.lax.full_like(x, value, dtype, shape))

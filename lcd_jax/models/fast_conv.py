@@ -10,7 +10,7 @@ what keeps XLA from fusing a layer into each of its consumers (recomputing it up
 to 9 times) and lets each channel be written in place, into the interior of a
 zero-bordered tile: the next layer's padded input, with no pad pass between.
 Those tiles start unfilled (`empty_buffer`: XLA:CPU would zero-fill a loop's
-carry first, a pass over memory that cost 6-9% of a two-device train step);
+carry first, a pass over memory that cost ~7% of a two-device train step);
 only their borders are written before the loop. Partial sums are kept in
 `n_acc` accumulators so the adds do not wait on each other. Tiles of the batch
 go through `lax.map`, so one tile's activations stay in cache.
