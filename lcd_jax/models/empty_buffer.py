@@ -164,15 +164,15 @@ def empty(like: jax.Array, shape, dtype=None) -> jax.Array:
   2% slower)."""
   dtype = like.dtype if dtype is None else dtype
   shape = tuple(int(d) for d in shape)
-  fill = lambda value: (lambda x: jax.lax.full_like(x, value, dtype, shape))
+  zeros = lambda x: jax.lax.full_like(x, 0, dtype, shape)
   if mode() == "nan":
-    return fill(float("nan"))(like)
+    return jax.lax.full_like(like, float("nan"), dtype, shape)
   if not native():
-    return fill(0)(like)
+    return zeros(like)
   ffi = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(shape, dtype), vmap_method="broadcast_all")
   varying = tuple(sorted(jax.typeof(like).manual_axis_type.varying))   # shard_map axes `like` varies over
 
   def call(x):   # the result varies as `like` does, as full_like's would
     return jax.lax.pcast(ffi(x), varying, to="varying") if varying else ffi(x)
 
-  return jax.lax.platform_dependent(like, cpu=call, default=fill(0))
+  return jax.lax.platform_dependent(like, cpu=call, default=zeros)
