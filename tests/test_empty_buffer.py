@@ -74,7 +74,7 @@ def test_uninitialised_buffers_give_the_zero_filled_results(monkeypatch):
     np.testing.assert_array_equal(a, b)
 
 
-def test_the_cpu_program_calls_the_handler_and_no_zero_fill(monkeypatch):
+def test_the_cpu_program_calls_the_handler_and_other_platforms_do_not(monkeypatch):
   monkeypatch.setenv("LCD_EMPTY_BUFFERS", "1")
   _native_or_skip()
   fill = jax.jit(lambda x: jax.lax.dynamic_update_slice(empty_buffer.empty(x, (2, 5)), x[None], (1, 0)))

@@ -494,9 +494,9 @@ def encode_last_pool(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Seque
   The tiles go through one `lax.scan` that carries a zero-bordered buffer per layer: each layer
   writes its channels into the interior of its buffer, which is the next layer's padded input, so no
   tile pads, and no tile zero-fills the outputs of its channel loops (per tile, `lax.map` and
-  `lax.scan` outputs start as zeros; these buffers are zeroed once per call),
-  and the pooled convs read their taps as strided slices of it (no parity planes to copy): batch
-  128 on one thread 116 -> 108 ms."""
+  `lax.scan` outputs start as zeros; these buffers are zeroed once per call), and the pooled convs
+  read their taps as strided slices of it (no parity planes to copy): batch 128 on one thread
+  116 -> 108 ms."""
   b, h, w = x_BxHxWx1.shape[:3]
   act = ACTIVATIONS[activation][0]
   n = -(-b // tile)
