@@ -356,8 +356,6 @@ def machine_info() -> dict:
   import jax
   info = {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
           "jax_devices": [str(d) for d in jax.devices()], "jax_backend": jax.default_backend()}
-  from lcd_jax.models import empty_buffer
-  info["empty_buffers"] = empty_buffer.describe()   # whether the fast convs skip their zero-fills
   try:
     with open("/proc/cpuinfo") as f:
       names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]

@@ -9,9 +9,7 @@ channels are the iterations of a loop (`lax.fori_loop` / `lax.scan`), which is
 what keeps XLA from fusing a layer into each of its consumers (recomputing it up
 to 9 times) and lets each channel be written in place, into the interior of a
 zero-bordered tile: the next layer's padded input, with no pad pass between.
-Those tiles start unfilled (`empty_buffer`: XLA:CPU would zero-fill a loop's
-carry first, a pass over memory that cost ~7% of a two-device train step);
-only their borders are written before the loop. Partial sums are kept in
+Partial sums are kept in
 `n_acc` accumulators so the adds do not wait on each other. Tiles of the batch
 go through `lax.map`, so one tile's activations stay in cache.
 
@@ -28,8 +26,6 @@ from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
-
-from lcd_jax.models import empty_buffer
 
 N_ACC = 4  # independent partial sums per output (measured: 1 -> 1.45x slower; 4 best in training, 3-5 alike encoding)
 
@@ -103,20 +99,14 @@ def _channel(xp_CxHxWxB, k_3x3xI, b, act, n_acc):
 
 
 def _bordered_buffer(like, shape):
-  """A (C, h + 2, w + 2, ...) array with a zero border, for a loop that then writes its interior
-  in full (`_channels_into`): the border is written, the interior left unfilled (`empty_buffer`)."""
-  out = empty_buffer.empty(like, shape)
-  c, hp, wp = shape[:3]
-  z = (0,) * (len(shape) - 3)
-  row, col = jnp.zeros((c, 1, wp) + shape[3:], out.dtype), jnp.zeros((c, hp, 1) + shape[3:], out.dtype)
-  for start, part in (((0, 0, 0), row), ((0, hp - 1, 0), row), ((0, 0, 0), col), ((0, 0, wp - 1), col)):
-    out = jax.lax.dynamic_update_slice(out, part, start + z)
-  return out
+  """A zero (C, h + 2, w + 2, ...) array placed like `like` (device, shard_map axes), for a loop
+  that then writes its interior in full (`_channels_into`), leaving the zero border."""
+  return jax.lax.full_like(like, 0, like.dtype, tuple(int(d) for d in shape))
 
 
 def _conv_unpadded(xp, kernel_3x3xIxO, bias_O, act, n_acc):
   """The conv of the padded input as one plain (O, H, W, B) array (no border)."""
-  out = empty_buffer.empty(xp, (kernel_3x3xIxO.shape[-1], xp.shape[1] - 2, xp.shape[2] - 2) + xp.shape[3:])
+  out = _bordered_buffer(xp, (kernel_3x3xIxO.shape[-1], xp.shape[1] - 2, xp.shape[2] - 2) + xp.shape[3:])
   return _channels_into(xp, jnp.transpose(kernel_3x3xIxO, (3, 0, 1, 2)), bias_O, out, act, n_acc, border=0)
 
 
@@ -509,10 +499,8 @@ def encode_last_pool(convs: Sequence[tuple[jax.Array, jax.Array]], stages: Seque
       h, w = (h // 2, w // 2) if pool else (h, w)
       shapes.append((int(wd), h, w))
       pooled_after.append(pool)
-  # full_like: the buffers vary over a shard_map axis as x does (data-parallel encoding). Zeroed
-  # once per call, not `_bordered_buffer`: its handler would take x as an operand, so x (the
-  # converted input) would be materialised first: encode ~2% slower.
-  buffers = tuple(jax.lax.full_like(x, 0, shape=(c, hh + 2, ww + 2, tile)) for c, hh, ww in shapes)
+  # Zeroed once per call and carried across tiles (each tile rewrites the interiors).
+  buffers = tuple(_bordered_buffer(x, (c, hh + 2, ww + 2, tile)) for c, hh, ww in shapes)
 
   # (O, 3, 3, I) kernels and biases once, outside the loop over tiles.
   weights = [(jnp.transpose(k, (3, 0, 1, 2)), bias) for k, bias in convs]
