@@ -193,14 +193,14 @@ def patch_normalise(images: np.ndarray, patch: int = 8) -> np.ndarray:
 class PatchNorm(Baseline):
   """Patch-normalised pixels.
 
-  metric="sad" (default, as SeqSLAM): S = -mean |a - b| (sum of absolute
-  differences / pixels). metric="cosine": cosine similarity of the
-  patch-normalised images (better on Nordland: SAD favours images with many
-  flat patches, e.g. tunnels, which sit close to everything).
+  metric="cosine" (default, its strongest setting): cosine similarity of the
+  patch-normalised images. metric="sad": S = -mean |a - b| (SeqSLAM's difference,
+  used inside `seqslam`; weaker alone, as it favours images with many flat
+  patches, e.g. tunnels, which sit close to everything).
   """
   patch: int = 8
   max_pixels: int | None = 2048
-  metric: str = "sad"
+  metric: str = "cosine"
   name: str = "patchnorm"
 
   def __post_init__(self):
@@ -343,7 +343,7 @@ class SeqSlam(Baseline):
     return np.arange(self.length) - self.length // 2
 
   def describe(self, images):
-    return PatchNorm(self.patch, self.max_pixels).describe(images)
+    return PatchNorm(self.patch, self.max_pixels, metric="sad").describe(images)
 
   def differences(self, dataset: Dataset) -> np.ndarray:
     """Contrast-enhanced difference matrix DD (queries x database), shifted to be >= 0."""
