@@ -1,5 +1,5 @@
 """lcd eval --dataset SPEC [--workdir DIR] [--baselines raw,patchnorm,hog,seqslam,bow]
-[--exclude W] [--tolerance T] [--json OUT] [--timing-queries N]
+[--exclude W] [--tolerance T] [--seq L] [--verify K] [--json OUT] [--timing-queries N]
 
 Evaluates a trained model (--workdir) and/or classic baselines per PROTOCOL.md,
 prints a table and, with --json OUT, writes OUT plus OUT's stem + _pr.png
@@ -28,6 +28,12 @@ def add_arguments(p):
                  help="write results to OUT (PROTOCOL.md schema) and the PR / similarity PNGs beside it")
   p.add_argument("--timing-queries", type=int, default=200, metavar="N",
                  help="queries (evenly spaced) timed for ms_per_query; 0 = all")
+  p.add_argument("--seq", type=int, default=1, metavar="L",
+                 help="also score every method after sequence matching over L queries (SeqSLAM-style; "
+                      "causal and both directions in-sequence, centred across traversals; 1 = off)")
+  p.add_argument("--verify", type=int, default=0, metavar="K",
+                 help="also re-rank each query's top K candidates by ORB + RANSAC inliers (0 = off; "
+                      "skipped, with the reason in the JSON, for frames under 48 pixels high)")
   p.add_argument("--vocab", default=None, metavar="SPEC",
                  help="bow: dataset whose images train the vocabulary (default: split=train of --dataset "
                       "when it says split=val, else its database frames)")
@@ -61,8 +67,12 @@ def run(args) -> int:
     if name == "bow":
       kwargs["vocab_images"] = _vocab_images(args.dataset, args.vocab)
     methods[name] = runner.baseline_method(name, **kwargs)
+  from lcd_jax.errors import require
+  require(args.seq >= 1, f"--seq {args.seq}: the sequence length must be >= 1 (1 = off)")
+  require(args.verify >= 0, f"--verify {args.verify}: the number of candidates must be >= 0 (0 = off)")
   report = runner.evaluate(dataset, methods, exclude=args.exclude, tolerance=args.tolerance,
-                           timing_queries=args.timing_queries or None)
+                           timing_queries=args.timing_queries or None,
+                           stages=runner.Stages(seq=args.seq, verify=args.verify))
   print(runner.format_table(report.summary))
   if args.json:
     for path in runner.write_outputs(report, dataset, args.json):

@@ -96,6 +96,24 @@ def build_relation(dataset: Dataset, neg_gap: int, images: np.ndarray | None = N
   return Relation(images=pool, rel=rel, traversal=traversal, index=index, positives=positives, anchors=anchors)
 
 
+def join_relations(relations: list[Relation]) -> Relation:
+  """One pool of several datasets' items: each keeps its own relation, and two items of
+  different datasets are known negatives (different places)."""
+  require(len(relations) > 0, "join_relations: nothing to join")
+  if len(relations) == 1:
+    return relations[0]
+  sizes = [len(r.rel) for r in relations]
+  starts = np.r_[0, np.cumsum(sizes)[:-1]]
+  rel = np.full((sum(sizes),) * 2, NEGATIVE, np.int8)
+  for r, s in zip(relations, starts):
+    rel[s:s + len(r.rel), s:s + len(r.rel)] = r.rel
+  return Relation(images=np.concatenate([r.images for r in relations]), rel=rel,
+                  traversal=np.concatenate([r.traversal for r in relations]),
+                  index=np.concatenate([r.index for r in relations]),
+                  positives=np.concatenate([r.positives + s for r, s in zip(relations, starts)]),
+                  anchors=np.concatenate([r.anchors + s for r, s in zip(relations, starts)]))
+
+
 def _rng(seed: int, step: int, salt: int) -> np.random.Generator:
   return np.random.default_rng([int(seed), int(step), salt])
 

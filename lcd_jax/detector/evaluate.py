@@ -47,14 +47,14 @@ def calibration_frames(model, spec: str = "train", n: int = 512) -> np.ndarray |
   """Frames for `LoopDetector.calibrate`: "train" = the model's own training data (its config's
   data and split), "none" = None (the detector then centres on its warm-up frames), else a
   dataset spec. At most `n` frames, evenly spaced (both traversals for cross-traversal data)."""
-  from lcd_jax.data.specs import load_dataset
+  from lcd_jax.data import mixture
   if spec == "none":
     return None
+  size = tuple(int(v) for v in model.config.model.input_size)
   if spec == "train":
-    ds = load_dataset(model.config.data, split=model.config.split)
+    images = mixture.all_images(model.config.data, size, split=model.config.split)
   else:
-    ds = load_dataset(spec)
-  images = ds.all_images()
+    images = mixture.all_images(spec, size)
   idx = np.unique(np.linspace(0, len(images) - 1, min(n, len(images))).astype(int))
   return images[idx]
 

@@ -108,14 +108,65 @@ class EvalReport:
   similarity_preview: dict[str, np.ndarray]  # per method: S downsampled for plots
 
 
+@dataclasses.dataclass(frozen=True)
+class Stages:
+  """What runs after a method's similarity: sequence matching (length > 1) and geometric
+  re-ranking of each query's top `verify` candidates (0 = off)."""
+  seq: int = 1
+  verify: int = 0
+  verify_weight: float = 2.0
+
+  @property
+  def active(self) -> bool:
+    return self.seq > 1 or self.verify > 0
+
+  def suffix(self) -> str:
+    return (f"+seq{self.seq}" if self.seq > 1 else "") + (f"+geo{self.verify}" if self.verify > 0 else "")
+
+
+def staged_result(S_MxN: np.ndarray, dataset: Dataset, stages: Stages, *, exclude: int | None = None,
+                  tolerance: int | None = None, verbose: bool = True) -> tuple[dict, np.ndarray, str | None]:
+  """PROTOCOL.md metrics of S after `stages` (sequence matching, then geometric re-ranking).
+
+  Returns (metrics, the staged similarity, why verification was skipped or None)."""
+  from lcd_jax import geometry
+  from lcd_jax.eval import sequence
+  in_seq = dataset.protocol == IN_SEQUENCE
+  w = protocol.effective_exclude(dataset, exclude) if in_seq else None
+  Z = sequence.sequence_similarity(S_MxN, in_sequence=in_seq, exclude=w,
+                                   params=sequence.SequenceParams(length=stages.seq))
+  skipped = None
+  if stages.verify > 0:
+    ok, skipped = geometry.usable(dataset.image_size)
+    if ok:
+      queries = dataset.frames if dataset.queries is None else dataset.queries
+      cand, score, _ = geometry.rerank(Z, queries, dataset.frames, k=stages.verify, weight=stages.verify_weight,
+                                       progress=verbose)
+      tol = (dataset.tolerance if tolerance is None else int(tolerance)) if in_seq else 0
+      res = protocol.evaluate_candidates(cand, score, dataset.gt, in_sequence=in_seq, tolerance=tol)
+      res.update(exclude=w or 0, tolerance=tol, candidates=cand, scores=score)
+      return res, Z, None
+    if verbose:
+      print(f"eval: {dataset.name}: {skipped}", file=sys.stderr)
+  return protocol.evaluate_similarity(Z, dataset, exclude=exclude, tolerance=tolerance), Z, skipped
+
+
+def _row(name: str, res: dict, ms) -> dict:
+  return {"method": name, "r_at_1": round(res["r_at_1"], 6), "r_at_100p": round(res["r_at_100p"], 6),
+          "ap": round(res["ap"], 6), "n_queries": int(res["n_queries"]),
+          "ms_per_query": None if ms is None else round(ms, 4)}
+
+
 def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tolerance: int | None = None,
              timing_queries: int | None = DEFAULT_TIMING_QUERIES, timing: bool = True,
-             verbose: bool = True) -> EvalReport:
+             verbose: bool = True, stages: Stages = Stages()) -> EvalReport:
   """Evaluates every method on `dataset` per PROTOCOL.md.
 
   methods: {name: Method | similarity_fn}. exclude / tolerance override the
   dataset's (in-sequence only). timing_queries: queries timed for
   ms_per_query (evenly spaced; None or 0: all); timing=False skips timing.
+  stages: with sequence matching and / or verification on, every method gets a second
+  row, "<name>+seqL+geoK", scored after them.
   """
   require(len(methods) > 0, "nothing to evaluate: name --baselines and/or a --workdir")
   require(dataset.gt is not None,
@@ -132,11 +183,20 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
       ms = time_per_query(method.query_timer(dataset), n_q, timing_queries)
     if verbose:
       print(f"eval: {name}: R@1 {res['r_at_1']:.4f}  ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
-    rows.append({"method": name, "r_at_1": round(res["r_at_1"], 6), "r_at_100p": round(res["r_at_100p"], 6),
-                 "ap": round(res["ap"], 6), "n_queries": int(res["n_queries"]),
-                 "ms_per_query": None if ms is None else round(ms, 4)})
+    rows.append(_row(name, res, ms))
     metrics[name] = res
-    previews[name] = _downsample_for_plot(S, res["exclude"] if dataset.protocol == IN_SEQUENCE else None)
+    in_seq_exclude = res["exclude"] if dataset.protocol == IN_SEQUENCE else None
+    previews[name] = _downsample_for_plot(S, in_seq_exclude)
+    if stages.active:
+      staged = name + stages.suffix()
+      t0 = time.perf_counter()
+      res, Z, skipped = staged_result(S, dataset, stages, exclude=exclude, tolerance=tolerance, verbose=verbose)
+      if verbose:
+        print(f"eval: {staged}: R@1 {res['r_at_1']:.4f}  ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+      rows.append({**_row(staged, res, None), **({"verify_skipped": skipped} if skipped else {})})
+      metrics[staged] = res
+      previews[staged] = _downsample_for_plot(np.where(np.isfinite(Z), Z, np.nan), in_seq_exclude)
+      del Z
     del S
   summary = {"dataset": dataset.name, "protocol": dataset.protocol, "n_frames": int(dataset.n_frames),
              "rows": rows}

@@ -9,8 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lcd_jax import models
-from lcd_jax.data import images as image_io
-from lcd_jax.data.specs import load_dataset
+from lcd_jax.data import mixture
 from lcd_jax.errors import LcdError
 from lcd_jax.io_utils import save_figure
 
@@ -32,8 +31,7 @@ def to_model_input(images_BxHxW: jax.Array) -> jax.Array:
 
 def training_images(config, split: str | None = None) -> np.ndarray:
   """All images (both traversals for cross-traversal data) of the config's split, at the model's input size."""
-  ds = load_dataset(config.data, split=split or config.split)
-  return image_io.resize(ds.all_images(), tuple(int(v) for v in config.model.input_size))
+  return mixture.all_images(config.data, tuple(int(v) for v in config.model.input_size), split=split or config.split)
 
 
 def build_model(config):

@@ -23,9 +23,10 @@ import numpy as np
 
 from lcd_jax import losses, models
 from lcd_jax.data import images as image_io
+from lcd_jax.data import mixture
 from lcd_jax.data import pairs as pair_data
+from lcd_jax.data.mixture import SEPARATOR
 from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
-from lcd_jax.data.specs import load_dataset
 from lcd_jax.errors import LcdError, require
 from lcd_jax.io_utils import atomic_write_json
 from lcd_jax.train.autoencoder import to_model_input
@@ -54,14 +55,17 @@ def _check(config) -> None:
             "for P x K triplet batches")
 
 
-def split_datasets(config) -> tuple[Dataset, Dataset | None]:
-  """(training part, tuning part or None) of `config.split` of `config.data`."""
-  ds = load_dataset(config.data, split=config.split)
+def split_datasets(config) -> list[tuple[Dataset, Dataset | None]]:
+  """Per part of `config.data` (`SPEC;SPEC;...`): (training part, tuning part or None) of `config.split`."""
+  out = []
   f = float(config.tune_fraction)
-  if f <= 0:
-    return ds, None
-  train, tune = ds.split("train", f), ds.split("val", f)
-  return train, dataclasses.replace(tune, name=f"{ds.name} tune slice (last {f:g})")
+  for ds in mixture.load_parts(config.data, split=config.split):
+    if f <= 0:
+      out.append((ds, None))
+    else:
+      tune = ds.split("val", f)
+      out.append((ds.split("train", f), dataclasses.replace(tune, name=f"{ds.name} tune slice (last {f:g})")))
+  return out
 
 
 def build_model(config):
@@ -70,14 +74,16 @@ def build_model(config):
 
 def prepare(config):
   _check(config)
-  train_ds, tune_ds = split_datasets(config)
+  split = split_datasets(config)
   size = _size(config)
-  pool = image_io.resize(train_ds.all_images(), size)
-  relation = pair_data.build_relation(train_ds, int(config.pairs.neg_gap), images=pool,
-                                      positive_radius=int(config.pairs.positive_radius))
+  relation = pair_data.join_relations([
+      pair_data.build_relation(train_ds, int(config.pairs.neg_gap), images=image_io.resize(train_ds.all_images(), size),
+                               positive_radius=int(config.pairs.positive_radius))
+      for train_ds, _ in split])
   hard = float(config.pairs.hard_fraction)
   neighbours = pair_data.confusable_neighbours(relation, 8) if config.loss == "triplet" and hard > 0 else None
-  return {"relation": relation, "neighbours": neighbours, "train": train_ds, "tune": tune_ds}
+  tunes = [t for _, t in split if t is not None]
+  return {"relation": relation, "neighbours": neighbours, "train": [d for d, _ in split], "tune": tunes or None}
 
 
 def init_params(module, rng, config):
@@ -95,6 +101,8 @@ def pretrain_config(config, n_train_frames: int | None = None):
   c = config.pretrain.copy_and_resolve_references()
   data = str(config.data)
   if n_train_frames is not None and float(config.tune_fraction) > 0:
+    require(len(mixture.parts(data)) == 1, "config.init=autoencoder with tune_fraction > 0 needs one dataset "
+                                           "in config.data (pretrain with config.init_from instead)")
     data = f"{data},limit={int(n_train_frames)}"  # limit applies after the split
   with c.unlocked():
     c.data, c.split, c.seed = data, str(config.split), int(config.seed)
@@ -143,7 +151,7 @@ def warm_start(params, config, workdir: str | None = None):
             "pass --config.init_from=AE_WORKDIR (train one with configs/deconvnet_ae.py)")
     from lcd_jax.train.loop import train_and_evaluate
     init_from = os.path.join(workdir, PRETRAIN_SUBDIR)
-    train_ds, _ = split_datasets(config)
+    train_ds, _ = split_datasets(config)[0]
     train_and_evaluate(pretrain_config(config, train_ds.n_frames), init_from)
   source, encoder = encoder_source(init_from)
   theirs, ours = str(source.get("activation", "elu")), str(config.model.activation)
@@ -309,19 +317,30 @@ def evaluate(model, dataset: Dataset, config) -> dict:
           "protocol": place, "pairs": {**pair, "n_pairs": int(len(labels))}, "threshold_rule": rule}
 
 
+def _mean_metrics(runs: list[dict]) -> dict:
+  """One metrics dict of several datasets' (`evaluate`'s form): their means, and each run under "parts"."""
+  if len(runs) == 1:
+    return runs[0]
+  mean = lambda key: {k: float(np.mean([r[key][k] for r in runs])) for k in runs[0][key]
+                      if all(k in r[key] for r in runs)}
+  return {"dataset": SEPARATOR.join(r["dataset"] for r in runs), "protocol_name": "mean of parts",
+          "protocol": mean("protocol"), "pairs": mean("pairs"), "threshold_rule": runs[0]["threshold_rule"],
+          "parts": runs}
+
+
 def finish(module, params, config, data, workdir):
   from lcd_jax.api import Model
   model = Model(config=config, module=module, variables={"params": params})
   out = {}
-  val = load_dataset(config.data, split="val")
-  if val.gt is not None and val.gt.any():
-    out["val"] = evaluate(model, val, config)
+  vals = [ds for ds in mixture.load_parts(config.data, split="val") if ds.gt is not None and ds.gt.any()]
+  if vals:
+    out["val"] = _mean_metrics([evaluate(model, ds, config) for ds in vals])
     atomic_write_json(os.path.join(workdir, "val_metrics.json"), out["val"])
   else:
     print(f"{config.data}: its validation split has no loop closures; no val_metrics.json "
           f"(evaluate with lcd eval --workdir {workdir} --dataset SPEC)")
-  if data.get("tune") is not None:
-    out["tune"] = evaluate(model, data["tune"], config)
+  if data.get("tune"):
+    out["tune"] = _mean_metrics([evaluate(model, ds, config) for ds in data["tune"]])
     atomic_write_json(os.path.join(workdir, "tune_metrics.json"), out["tune"])
   return {f"{name}_{k}": v for name, m in out.items() for k, v in {**m["protocol"], **{
       f"pair_{pk}": pv for pk, pv in m["pairs"].items()}}.items()

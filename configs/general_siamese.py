@@ -1,0 +1,75 @@
+"""The general place descriptor: one Siamese embedding trained on many kinds of place, fused
+with HOG and high-passed pixels, each part whitened on the training pairs.
+
+lcd train --config configs/general_siamese.py --workdir runs/general \\
+    [--config.data="synthetic:frames=1200,seed=1;...;vprbench:$LCD_SHARED/datasets/sped607,split=train"]
+lcd eval --workdir runs/general --dataset SPEC --seq 10 --verify 5
+
+Places it must recognise are places it has never seen (other buildings, seasons, day and
+night), so it learns from several procedural worlds (seeds 1-3; the demo tests on seed 0)
+and, where ../shared is present, from Nordland A's training frames and SPED's first
+four fifths (`with_real_data`). Every image is resized to 64 x 128, a middle ground
+between the world's 96 x 336 and SPED's ~74 x 99 (HOG there: world 1 R@1 0.488 vs 0.529 at
+96 x 336; SPED's first fifths 0.506 vs 0.494 at 64 x 96), whose HOG (3,780 values) is small
+enough to whiten; the high-passed pixels (8,192) are not, so the fusion is net + HOG. Recipe as the Nordland one (configs/nordland_siamese.py):
+semi-hard triplets from scratch, weight decay, the fused and whitened descriptor;
+photometric jitter (brightness, contrast, gamma, blur) and 2-pixel shifts, since the
+cameras it will meet differ from these.
+"""
+
+import os
+
+import ml_collections
+
+from lcd_jax.config_utils import load_module
+
+WORLDS = "synthetic:frames=1200,seed=1;synthetic:frames=1200,seed=2;synthetic:frames=1200,seed=3"
+
+
+def real_parts(shared: str) -> str:
+  """The real training data of ../shared (Nordland A, SPED) as `;`-joined specs, where present."""
+  out = []
+  nordland = os.path.join(shared, "datasets", "nordland64", "nordland64_A.npz")
+  sped = os.path.join(shared, "datasets", "sped607")
+  if os.path.exists(nordland):
+    out.append(f"nordland:{nordland}")
+  if os.path.isdir(sped):
+    out.append(f"vprbench:{sped},size=74x99")
+  return ";".join(out)
+
+
+def get_config() -> ml_collections.ConfigDict:
+  c = load_module(os.path.join(os.path.dirname(os.path.abspath(__file__)), "siamese.py")).get_config()
+  c.data = WORLDS
+  c.model.input_size = (64, 128)
+  c.model.stages = ((16,), (32,), (64,))    # -> 8 x 16 x 64 before the LCA
+  c.model.lca_dim = 16
+  c.model.head = "embedding"
+  c.model.embed_dim = 256
+  c.model.distance = "euclidean"
+  c.model.pixel_weight = 0.0
+  c.model.hog_weight = 0.4                  # squared distance 0.6 net + 0.4 HOG
+  c.model.whiten = "pairs"
+  c.model.whiten_shrink = 1.0
+  c.loss = "triplet"
+  c.mining = "semi_hard"
+  c.margin = 0.3
+  c.pairs.neg_gap = 10
+  c.pairs.per_group = 2
+  c.init = "scratch"
+  c.augment.enabled = True
+  c.augment.brightness = 0.3
+  c.augment.contrast = 0.3
+  c.augment.gamma = 0.3
+  c.augment.blur = 0.5
+  c.augment.shift = 2
+  c.optimizer = "adamw"
+  c.weight_decay = 0.05
+  c.learning_rate = 1e-3
+  c.batch_size = 64
+  c.num_steps = 600
+  c.warmup_steps = 50
+  c.eval.neg_gap = 10
+  c.log_every = 50
+  c.checkpoint_every = 200
+  return c

@@ -1,0 +1,147 @@
+"""Geometric verification of loop candidates: ORB matches + RANSAC fundamental matrix (OpenCV).
+
+Two views of one place share many features that agree on one epipolar geometry; two
+look-alike places rarely do. Used by the detector (each reported loop) and by
+`lcd eval --verify K` (the top-K candidates of every query re-ranked by their inliers).
+
+Frames smaller than `min_source_height` carry too little detail for ORB (Nordland's
+64 x 32): `usable(shape)` says so and callers skip verification with that reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+from lcd_jax.errors import require
+
+
+@dataclasses.dataclass(frozen=True)
+class GeometricParams:
+  n_features: int = 500
+  ratio: float = 0.8               # Lowe's ratio test
+  ransac_threshold: float = 2.0    # pixels (of the upscaled image)
+  min_inliers: int = 12            # verified when at least this many matches agree
+  min_height: int = 192            # small frames are upscaled to this height before ORB
+  min_source_height: int = 48      # frames lower than this are not verified (too little detail)
+
+  @classmethod
+  def of(cls, config) -> "GeometricParams":
+    """From a ConfigDict / dict with (a subset of) these fields."""
+    names = {f.name: f.type for f in dataclasses.fields(cls)}
+    cast = {"int": int, "float": float}
+    return cls(**{k: cast[t](config[k]) for k, t in names.items() if k in config})
+
+
+@dataclasses.dataclass(frozen=True)
+class GeometryResult:
+  verified: bool
+  inliers: int
+  matches: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Features:
+  points_Nx2: np.ndarray           # float32 keypoint positions
+  descriptors: np.ndarray | None   # (N, 32) uint8, None when no keypoint was found
+
+
+def usable(image_shape, params: GeometricParams = GeometricParams()) -> tuple[bool, str]:
+  """(True, "") when frames of this (H, W) can be verified, else (False, the reason)."""
+  h = int(image_shape[0])
+  if h < params.min_source_height:
+    return False, (f"frames are {h} pixels high, below geometric.min_source_height={params.min_source_height}: "
+                   "too little detail for ORB, so loops are not verified")
+  return True, ""
+
+
+def _prepare(image_HxW: np.ndarray, min_height: int) -> np.ndarray:
+  h, w = image_HxW.shape
+  if h >= min_height:
+    return image_HxW
+  f = min_height / h
+  return cv2.resize(image_HxW, (int(round(w * f)), min_height), interpolation=cv2.INTER_LINEAR)
+
+
+def orb_features(image_HxW: np.ndarray, params: GeometricParams = GeometricParams()) -> Features:
+  """ORB keypoints and descriptors of one grey image."""
+  image_HxW = np.asarray(image_HxW)
+  require(image_HxW.ndim == 2, f"geometric verification needs grey (H, W) frames, got shape {image_HxW.shape}")
+  img = _prepare(np.ascontiguousarray(image_HxW, np.uint8), params.min_height)
+  orb = cv2.ORB_create(nfeatures=params.n_features, edgeThreshold=15, patchSize=15, fastThreshold=10)
+  kps, des = orb.detectAndCompute(img, None)
+  return Features(np.array([k.pt for k in kps], np.float32).reshape(-1, 2), des)
+
+
+def verify_features(a: Features, b: Features, params: GeometricParams = GeometricParams()) -> GeometryResult:
+  """How many ORB matches of two frames agree on one fundamental matrix."""
+  if a.descriptors is None or b.descriptors is None or len(a.descriptors) < 2 or len(b.descriptors) < 2:
+    return GeometryResult(False, 0, 0)
+  knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(a.descriptors, b.descriptors, k=2)
+  good = [m[0] for m in knn if len(m) == 2 and m[0].distance < params.ratio * m[1].distance]
+  if len(good) < 8:
+    return GeometryResult(False, 0, len(good))
+  src = a.points_Nx2[[m.queryIdx for m in good]]
+  dst = b.points_Nx2[[m.trainIdx for m in good]]
+  # USAC_FAST (LO-RANSAC): as many inliers as 1000 plain RANSAC iterations in a sixth of the time.
+  F, inl = cv2.findFundamentalMat(src, dst, cv2.USAC_FAST, params.ransac_threshold, 0.99, 1000)
+  n_in = int(inl.sum()) if F is not None and inl is not None else 0
+  return GeometryResult(n_in >= params.min_inliers, n_in, len(good))
+
+
+def verify_pair(image_a: np.ndarray, image_b: np.ndarray, params: GeometricParams = GeometricParams()) -> GeometryResult:
+  return verify_features(orb_features(image_a, params), orb_features(image_b, params), params)
+
+
+class FeatureCache:
+  """ORB features of a frame array, computed once per frame on first use."""
+
+  def __init__(self, frames_NxHxW: np.ndarray, params: GeometricParams = GeometricParams()):
+    self.frames, self.params = frames_NxHxW, params
+    self._cache: dict[int, Features] = {}
+
+  def __getitem__(self, i: int) -> Features:
+    i = int(i)
+    if i not in self._cache:
+      self._cache[i] = orb_features(self.frames[i], self.params)
+    return self._cache[i]
+
+
+def inlier_score(inliers: int, params: GeometricParams = GeometricParams()) -> float:
+  """Inliers as a confidence in [0, 1): 0 at none, 0.5 at min_inliers (saturating)."""
+  return float(inliers) / (float(inliers) + float(params.min_inliers))
+
+
+def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *, k: int = 5,
+           weight: float = 2.0, params: GeometricParams = GeometricParams(), progress: bool = False):
+  """Each query's top-k candidates of S (-inf = not allowed) re-scored by geometry.
+
+  score = S[q, j] + weight * inlier_score(inliers(q, j)); the best of the k is the
+  query's candidate. S should be on a per-query standardised scale (`eval.sequence`),
+  so that `weight` means the same for every descriptor. Returns (candidates_M with -1
+  for none, scores_M, inliers_M of the chosen candidate).
+  """
+  from tqdm import tqdm
+  S_MxN = np.asarray(S_MxN)
+  m = len(S_MxN)
+  require(int(k) >= 1, f"verify k={k}: re-rank at least one candidate")
+  k = min(int(k), S_MxN.shape[1])
+  top = np.argpartition(-S_MxN, k - 1, axis=1)[:, :k]
+  top_s = np.take_along_axis(S_MxN, top, 1)
+  q_cache = FeatureCache(query_frames, params)
+  db_cache = q_cache if query_frames is db_frames else FeatureCache(db_frames, params)
+  candidates = np.full(m, -1, np.int64)
+  scores = np.full(m, -np.inf, np.float64)
+  inliers = np.zeros(m, np.int64)
+  for i in tqdm(range(m), desc="verify", unit="query", disable=not progress, dynamic_ncols=True):
+    best = -np.inf
+    for j, s in zip(top[i], top_s[i]):
+      if not np.isfinite(s):
+        continue
+      n_in = verify_features(q_cache[i], db_cache[j], params).inliers
+      fused = float(s) + weight * inlier_score(n_in, params)
+      if fused > best:
+        best, candidates[i], scores[i], inliers[i] = fused, j, fused, n_in
+  return candidates, scores, inliers
