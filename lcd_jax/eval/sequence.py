@@ -57,6 +57,52 @@ def standardise_rows(S_MxN: np.ndarray, allowed_MxN: np.ndarray | None) -> np.nd
   return (S - mean) / np.where(var > 1e-12, np.sqrt(var), np.inf).astype(np.float32)
 
 
+def _trajectories(params: SequenceParams, *, in_sequence: bool, causal: bool):
+  """(query steps k, the distinct database offset patterns round(v k), steps a trajectory needs)."""
+  L = int(params.length)
+  steps = np.arange(-(L - 1), 1) if causal else np.arange(L) - L // 2
+  velocities = params.velocities or (BOTH_WAYS if in_sequence else FORWARD)
+  patterns = sorted({tuple(int(np.floor(v * k + 0.5)) for k in steps) for v in velocities})
+  return steps, patterns, max(1, int(np.ceil(float(params.min_fraction) * L)))
+
+
+def standardise_row(s_N: np.ndarray) -> np.ndarray:
+  """One query's row, standardised as `standardise_rows` does (all entries allowed)."""
+  s = np.asarray(s_N, np.float32)
+  if len(s) == 0:
+    return s
+  std = float(s.std())
+  return ((s - s.mean()) / (std if std > 1e-6 else np.inf)).astype(np.float32)
+
+
+def online_sequence_row(history: list[np.ndarray], *, in_sequence: bool,
+                        params: SequenceParams = SequenceParams()) -> np.ndarray:
+  """The newest query's sequence-matched row, from the standardised rows of the last
+  `length` queries (`history[-1]` the newest; each row as long as the database it could use
+  then). Causal: equals `sequence_similarity`'s row in-sequence, where it is causal too."""
+  require(len(history) > 0, "online_sequence_row: no query yet")
+  newest = history[-1]
+  n = len(newest)
+  if int(params.length) == 1 or n == 0:
+    return np.array(newest, np.float32)
+  steps, patterns, need = _trajectories(params, in_sequence=in_sequence, causal=True)
+  j = np.arange(n)
+  best = np.full(n, -np.inf, np.float32)
+  for offsets in patterns:
+    total = np.zeros(n, np.float32)
+    count = np.zeros(n, np.int32)
+    for k, off in zip(steps, offsets):
+      if -k >= len(history):
+        continue
+      row = history[len(history) - 1 + int(k)]
+      src = j + int(off)
+      ok = (src >= 0) & (src < len(row))
+      total[ok] += row[src[ok]]
+      count += ok
+    np.maximum(best, np.where(count >= need, total / np.maximum(count, 1), -np.inf), out=best)
+  return best
+
+
 def _shifted(A_MxN: np.ndarray, dk: int, dj: int) -> np.ndarray:
   """B[i, j] = A[i + dk, j + dj] where that exists, else NaN."""
   m, n = A_MxN.shape
@@ -88,10 +134,7 @@ def sequence_similarity(S_MxN: np.ndarray, *, in_sequence: bool, exclude: int | 
   if L == 1:
     out = np.nan_to_num(Z, nan=-np.inf)
     return out
-  steps = np.arange(-(L - 1), 1) if in_sequence else np.arange(L) - L // 2
-  velocities = params.velocities or (BOTH_WAYS if in_sequence else FORWARD)
-  patterns = sorted({tuple(int(np.floor(v * k + 0.5)) for k in steps) for v in velocities})
-  need = max(1, int(np.ceil(float(params.min_fraction) * L)))
+  steps, patterns, need = _trajectories(params, in_sequence=in_sequence, causal=in_sequence)
   best = np.full((m, n), -np.inf, np.float32)
   for offsets in patterns:
     total = np.zeros((m, n), np.float32)
