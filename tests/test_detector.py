@@ -42,7 +42,7 @@ def basis(dim, i, mix=None, w=0.0):
 
 
 def make(encoder, **overrides):
-  cfg = {"exclude": 3, "alpha": 0.8, "beta": 0.5, "gamma": 0.9, "consistency": 1, "top_k": 4,
+  cfg = {"mode": "two_tier", "exclude": 3, "alpha": 0.8, "beta": 0.5, "gamma": 0.9, "consistency": 1, "top_k": 4,
          "range_margin": 0, "center": "none"}
   cfg.update(overrides)
   return LoopDetector(cfg, encoder)
@@ -238,15 +238,15 @@ def test_cross_traversal_insert_then_query(encoder):
 
 
 def test_geometric_verification_accepts_same_scene_rejects_other():
-  from lcd_jax.detector.verify import verify_pair
+  from lcd_jax.geometry import GeometricParams, verify_pair
   rng = np.random.default_rng(0)
   import cv2
   scene = (np.clip(cv2.resize(rng.random((24, 48)).astype(np.float32), (192, 96)), 0, 1) * 255).astype(np.uint8)
   scene = cv2.GaussianBlur(scene, (3, 3), 0)
   shifted = np.roll(scene, 6, axis=1)
   other = (np.clip(cv2.resize(rng.random((24, 48)).astype(np.float32), (192, 96)), 0, 1) * 255).astype(np.uint8)
-  same = verify_pair(scene, shifted, min_inliers=12)
-  diff = verify_pair(scene, other, min_inliers=12)
+  same = verify_pair(scene, shifted, GeometricParams(min_inliers=12))
+  diff = verify_pair(scene, other, GeometricParams(min_inliers=12))
   assert same.verified and same.inliers >= 12
   assert not diff.verified and diff.inliers < same.inliers
 
@@ -254,13 +254,16 @@ def test_geometric_verification_accepts_same_scene_rejects_other():
 def test_geometric_flag_and_required(encoder):
   rng = np.random.default_rng(2)
   frames = rng.integers(0, 255, (6, 16, 32), dtype=np.uint8)
-  det = make(encoder, exclude=1, alpha=-1.0, gamma=-1.0, beta=-1.0,
-             **{"geometric.enabled": True, "geometric.min_inliers": 10_000})
+  small = {"geometric.enabled": True, "geometric.min_inliers": 10_000, "geometric.min_source_height": 8}
+  det = make(encoder, exclude=1, alpha=-1.0, gamma=-1.0, beta=-1.0, **small)
   out = [det.add(f) for f in frames]
   assert all(d.verified is False for d in out[1:])
-  det = make(encoder, exclude=1, alpha=-1.0, gamma=-1.0, beta=-1.0,
-             **{"geometric.enabled": True, "geometric.required": True, "geometric.min_inliers": 10_000})
+  det = make(encoder, exclude=1, alpha=-1.0, gamma=-1.0, beta=-1.0, **small, **{"geometric.required": True})
   assert all(det.add(f) is None for f in frames)
+  # Frames under min_source_height (48 by default) are reported unverified, with the reason recorded.
+  det = make(encoder, exclude=1, alpha=-1.0, gamma=-1.0, beta=-1.0, **{"geometric.enabled": True})
+  out = [det.add(f) for f in frames]
+  assert all(d.verified is None for d in out[1:]) and "16 pixels high" in det.geometry_skipped
 
 
 def _stream(det, lows, highs, start, stop):

@@ -2,6 +2,7 @@
 
 import json
 import os
+import time
 
 import chex
 import jax
@@ -69,6 +70,29 @@ def test_interrupted_run_resumes_to_identical_parameters(tiny_npz, tmp_path):
   chex.assert_trees_all_close(resumed.params, full.params, rtol=1e-6, atol=1e-7)
   steps = [json.loads(l)["step"] for l in open(os.path.join(split_dir, "metrics.jsonl"))]
   assert steps == [2, 3, 4, 6]  # the stop at 3 logs once; nothing duplicated after resume
+
+
+def test_loop_keeps_at_most_two_steps_in_flight(tiny_npz, tmp_path, monkeypatch):
+  # Steps slowed by a sleeping host callback pile up in the dispatch queue unless the loop waits for them.
+  slow = jax.jit(lambda x: jax.pure_callback(lambda v: (time.sleep(0.05), v)[1],
+                                             jax.ShapeDtypeStruct(x.shape, x.dtype), x))
+  dispatched, most = [], []
+  make_step = loop.make_step
+
+  def counting_make_step(*args):
+    step_fn = make_step(*args)
+
+    def step(state, batch, rng):
+      state, metrics = step_fn(state, jax.tree.map(slow, batch), rng)
+      dispatched.append(metrics["loss"])
+      most.append(sum(not m.is_ready() for m in dispatched))
+      return state, metrics
+    return step
+
+  monkeypatch.setattr(loop, "make_step", counting_make_step)
+  config = tiny_ae_config(tiny_npz, num_steps=8, log_every=8, checkpoint_every=8)
+  loop.train_and_evaluate(config, str(tmp_path / "run"), progress=False)
+  assert len(dispatched) == 8 and max(most) <= 2, most
 
 
 def test_resuming_with_another_config_is_refused(tiny_npz, tmp_path):

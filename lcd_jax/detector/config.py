@@ -13,7 +13,15 @@ def default_config() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   # Two-tier pipeline (seed 001). Scores are cosine similarities of the model's
   # L2-normalised features, so every threshold lives in [-1, 1].
-  c.mode = "two_tier"          # two_tier: Data(H) ranges, then Data(L) | single: Data(L) over every frame
+  c.mode = "sequence"          # sequence: Data(L) over every allowed frame, sequence-matched and geometrically
+                               # verified | two_tier (seed 001): Data(H) ranges, then Data(L) | single: Data(L) argmax
+  # mode = sequence: score = the mean standardised similarity along the best trajectory of the last
+  # `sequence` queries (eval/sequence.py), + verify_weight x inliers / (inliers + min_inliers) for the
+  # best of its top `verify_top_k` candidates (geometry.py); a loop when score >= threshold.
+  c.sequence = 10
+  c.verify_top_k = 5
+  c.verify_weight = 2.0
+  c.threshold = 2.5            # z-units; `lcd detect` uses the model's calibrated one (detector_calibration.json)
   c.alpha = 0.3                # Data(H): a key frame whose high-dim similarity >= alpha opens its frame range
   c.beta = 0.6                 # key frames: a frame whose similarity to the reference frame < beta is a new key frame
   c.gamma = 0.4                # Data(L): a frame of an open range with low-dim similarity >= gamma is a loop
@@ -22,7 +30,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.exclude = 50               # exclusion window: query i may match only frames j <= i - exclude
   c.top_k = 4                  # key frames fetched from Data(H) per query (those >= alpha open ranges)
   c.range_margin = 2           # frames added on both sides of a key frame's range
-  c.consistency = 2            # k: report a loop once k consecutive queries agree (1 = off)
+  c.consistency = 2            # two_tier / single: report a loop once k consecutive queries agree (1 = off)
   c.consistency_tol = 4        # frames: consecutive matches agree when |j_t - j_(t-1)| <= tol
   c.data_h = "high"            # features of Data(H): high (pre-bottleneck maps, seed 001) | low (ablation)
   c.keyframe_feature = "low"   # descriptor compared with beta: low | high
@@ -42,13 +50,15 @@ def default_config() -> ml_collections.ConfigDict:
   c.motion.dilate = 2
   c.motion.min_area = 12
 
-  # Optional geometric verification of reported loops (ORB + RANSAC fundamental matrix).
+  # Geometric verification (ORB + RANSAC fundamental matrix; skipped, with the reason in
+  # `LoopDetector.geometry_skipped`, for frames under min_source_height).
   c.geometric = ml_collections.ConfigDict()
-  c.geometric.enabled = False
+  c.geometric.enabled = True
   c.geometric.required = False     # drop loops that fail the check (else report them with verified=False)
   c.geometric.n_features = 500
   c.geometric.ratio = 0.8          # Lowe ratio test
   c.geometric.ransac_threshold = 2.0
   c.geometric.min_inliers = 12
   c.geometric.min_height = 192     # small frames are upscaled to this height before ORB
+  c.geometric.min_source_height = 48
   return c

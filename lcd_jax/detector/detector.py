@@ -1,8 +1,17 @@
-"""The online two-tier loop detector of seed 001, for a live stream of frames.
+"""The online loop detector, for a live stream of frames.
 
-Per frame (`add`): mask dynamic objects and fill them, encode to a
-low-dimensional descriptor (Data(L), every frame) and high-dimensional
-pre-bottleneck maps (Data(H), key frames only), then
+Default (`mode = "sequence"`), per frame: mask dynamic objects, encode, compare the
+descriptor with every frame older than the exclusion window (Data(L)), standardise that
+row, score every candidate by the best straight trajectory through the last `sequence`
+queries' rows (`eval/sequence.py`, the same numbers as `lcd eval --seq`), verify the
+top `verify_top_k` candidates with ORB + RANSAC and add `verify_weight` x their inlier
+score (`geometry.py`); the best is a loop when its score reaches `threshold`. Scores are
+in standard deviations of the query's own row, so one threshold suits every model;
+`lcd detect` takes the one calibrated on the model's held-out training data.
+
+Seed 001's two-tier pipeline (`mode = "two_tier"`), per frame (`add`): mask dynamic
+objects and fill them, encode to a low-dimensional descriptor (Data(L), every frame)
+and high-dimensional pre-bottleneck maps (Data(H), key frames only), then
 
 1. Data(H): search the key frames older than the exclusion window; every key
    frame with similarity >= alpha opens its frame range (the frames it stands
@@ -50,8 +59,10 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from lcd_jax import geometry
 from lcd_jax.detector.encoder import FeatureEncoder
 from lcd_jax.detector import masking
+from lcd_jax.eval import sequence
 from lcd_jax.errors import require
 from lcd_jax.index import to_host
 
@@ -78,6 +89,9 @@ class Lookup:
   score: float
   n_ranges: int
   detection: Detection | None
+
+
+MODES = ("sequence", "two_tier", "single")
 
 
 class _Buffer:
@@ -132,7 +146,9 @@ def _deep_update(dst: dict, src: dict) -> None:
 
 
 def _check_config(c) -> None:
-  require(c.mode in ("two_tier", "single"), f"detector mode {c.mode!r}: use two_tier or single")
+  require(c.mode in MODES, f"detector mode {c.mode!r}: use one of {', '.join(MODES)}")
+  require(int(c.sequence) >= 1, f"detector sequence={c.sequence}: a trajectory has at least 1 query")
+  require(int(c.verify_top_k) >= 1, f"detector verify_top_k={c.verify_top_k}: verify at least 1 candidate")
   for name in ("alpha", "beta", "gamma"):
     v = float(c[name])
     require(-1.0 <= v <= 1.0, f"detector {name}={v}: similarities are cosines, use a value in [-1, 1]")
@@ -166,6 +182,10 @@ class _Settings:
   center: str
   center_frames: int
   fill: str
+  sequence: int
+  verify_top_k: int
+  verify_weight: float
+  threshold: float
   geometric: bool
   geometric_required: bool
 
@@ -207,6 +227,9 @@ class LoopDetector:
     self.encoder = model if isinstance(model, FeatureEncoder) else FeatureEncoder(model)
     self.masker = masker if masker is not None else masking.make_masker(
         self.config.mask, **{k: self.config.motion[k] for k in ("model", "threshold", "scale", "dilate", "min_area")})
+    self._geometry = geometry.GeometricParams.of(self.config.geometric)
+    self._sequence = sequence.SequenceParams(length=self._p.sequence)
+    self.geometry_skipped: str | None = None   # why frames were not verified (too small), once known
     self.reset()
 
   # ------------------------------------------------------------------ state
@@ -223,6 +246,9 @@ class LoopDetector:
     self._high_index = make_index(self.config.index, d_h, **storage)   # Data(H): key frames, id = key-frame number
     self._low_index = make_index(self.config.index, d_low) if self.config.mode == "single" else None
     self._images = []                                 # frames kept for geometric verification
+    self._orb = {}                                    # their ORB features, computed on first use
+    self._rows = {True: [], False: []}                # mode=sequence: the last queries' standardised rows
+                                                      # (in-sequence adds / cross-traversal queries)
     self._ref = None                                  # descriptor of the reference frame
     self._ref_pending = False                         # the next frame becomes the reference
     self._last_query = None                           # (query number, match index) of the last candidate
@@ -360,7 +386,7 @@ class LoopDetector:
     """`query` for precomputed raw encoder features."""
     self._flush()
     return self._lookup(low, high, max_frame=len(self) - 1,
-                        query_t=self._n_queries if query_t is None else int(query_t), image=image)
+                        query_t=self._n_queries if query_t is None else int(query_t), image=image, in_sequence=False)
 
   def insert_features(self, low, high, t: int | None = None, image=None, keyframe: bool | None = None) -> None:
     """Appends a frame (raw encoder features) to Data(L), and to Data(H) when it is a key frame.
@@ -377,9 +403,7 @@ class LoopDetector:
     t = len(self) if t is None else int(t)
     last = self._pending[-1][2] if self._pending else (int(self._t.view[-1]) if self._low.n else None)
     require(last is None or t > last, f"LoopDetector: frame id t={t} must increase (last was {last})")
-    require(not self._p.geometric or image is not None,
-            "LoopDetector: geometric verification needs the frames; pass image=")
-    return low, high, t, (None if not self._p.geometric else np.asarray(image, np.uint8))
+    return low, high, t, (None if not self._p.geometric or image is None else np.asarray(image, np.uint8))
 
   def _store(self, low, high, t: int, image, keyframe: bool | None) -> None:
     if self._p.center == "mean" and self._mu is None:
@@ -402,7 +426,7 @@ class LoopDetector:
     if keyframe:
       self._kf.append(n)
       self._high_index.add(high[None])
-    if image is not None:
+    if self._p.geometric:
       self._images.append(image)
 
   # ------------------------------------------------------------------ internals
@@ -439,7 +463,7 @@ class LoopDetector:
     for a frame whose features are still being computed on the device, centred there: returns
     the waiting function for `_lookup`, or None when the lookup must search itself (nothing to
     search, warm-up frames held back, or a backend without `search_started`)."""
-    if max_frame < 0 or self._pending or self._low.n == 0:
+    if max_frame < 0 or self._pending or self._low.n == 0 or self._p.mode == "sequence":
       return None
     if self._p.mode == "two_tier":
       index, n_ok = self._high_index, self._keyframes_by(max_frame)
@@ -474,9 +498,13 @@ class LoopDetector:
       frames.update(range(max(0, int(kf[i]) - m), min(max_frame, end + m) + 1))
     return np.array(sorted(frames), np.int64), len(sel)
 
-  def _lookup(self, low, high, *, max_frame: int, query_t: int, image, started=None) -> Lookup:
+  def _lookup(self, low, high, *, max_frame: int, query_t: int, image, started=None,
+              in_sequence: bool = True) -> Lookup:
     q = self._n_queries
     self._n_queries += 1
+    if self._p.mode == "sequence":
+      return self._sequence_lookup(low, high, max_frame=max_frame, query_t=query_t, image=image,
+                                   in_sequence=in_sequence)
     match, score, n_ranges = -1, -np.inf, 0
     if max_frame >= 0 and len(self):
       if self._pending:        # a query needs the map: the warm-up ends here
@@ -514,13 +542,63 @@ class LoopDetector:
         detection = Detection(query=int(query_t), match=int(self._t.view[match]), score=score, verified=verified)
     return Lookup(match=match, score=score, n_ranges=n_ranges, detection=detection)
 
-  def _verify(self, image, match: int) -> bool:
-    from lcd_jax.detector.verify import verify_pair
-    require(image is not None, "LoopDetector: geometric verification needs the query frame; pass image=")
-    g = self.config.geometric
-    return verify_pair(image, self._images[match], n_features=int(g.n_features), ratio=float(g.ratio),
-                       ransac_threshold=float(g.ransac_threshold), min_inliers=int(g.min_inliers),
-                       min_height=int(g.min_height)).verified
+  def _sequence_lookup(self, low, high, *, max_frame: int, query_t: int, image, in_sequence: bool) -> Lookup:
+    """mode = sequence: see the module docstring. Candidates that could not reach the threshold
+    even with every feature an inlier are not verified (their score stays the sequence score)."""
+    if self._pending and max_frame >= 0:
+      self._finish_warmup()
+    n_ok = max_frame + 1 if (max_frame >= 0 and not self._pending) else 0
+    if n_ok:
+      low, _ = self._centred(low, high)
+      row = np.einsum("nd,d->n", self._low.view[:n_ok], low)   # numpy's loop, not BLAS (see _lookup)
+    else:
+      row = np.zeros(0, np.float32)
+    history = self._rows[in_sequence]
+    history.append(sequence.standardise_row(row))
+    del history[:-self._p.sequence]
+    seq = sequence.online_sequence_row(history, in_sequence=in_sequence, params=self._sequence)
+    match, score, verified = -1, -np.inf, None
+    finite = np.flatnonzero(np.isfinite(seq))
+    if len(finite):
+      k = min(self._p.verify_top_k, len(finite))
+      top = finite[np.argpartition(-seq[finite], k - 1)[:k]]
+      top = top[np.argsort(-seq[top], kind="stable")]
+      check = self._p.geometric and self._geometry_usable(image)
+      query_features = None
+      for j in top.tolist():
+        s, ok = float(seq[j]), None
+        if check and s + self._p.verify_weight >= self._p.threshold:
+          if query_features is None:
+            query_features = geometry.orb_features(image, self._geometry)
+          inliers = geometry.verify_features(query_features, self._frame_features(j), self._geometry)
+          s += self._p.verify_weight * geometry.inlier_score(inliers.inliers, self._geometry)
+          ok = inliers.verified
+        if s > score:
+          match, score, verified = j, s, ok
+    detection = None
+    if match >= 0 and score >= self._p.threshold and not (self._p.geometric_required and verified is False):
+      detection = Detection(query=int(query_t), match=int(self._t.view[match]), score=score, verified=verified)
+    return Lookup(match=match, score=score, n_ranges=int(match >= 0), detection=detection)
+
+  def _geometry_usable(self, image) -> bool:
+    if image is None or (self._images and self._images[-1] is None):
+      self.geometry_skipped = "no frames were given (features without image=), so loops are not verified"
+      return False
+    ok, why = geometry.usable(np.shape(image), self._geometry)
+    if not ok:
+      self.geometry_skipped = why
+    return ok
+
+  def _frame_features(self, j: int) -> geometry.Features:
+    if j not in self._orb:
+      self._orb[j] = geometry.orb_features(self._images[j], self._geometry)
+    return self._orb[j]
+
+  def _verify(self, image, match: int) -> bool | None:
+    if not self._geometry_usable(image) or self._images[match] is None:
+      return None
+    return geometry.verify_features(geometry.orb_features(image, self._geometry), self._frame_features(match),
+                                    self._geometry).verified
 
   # ------------------------------------------------------------------ persistence (mapstore.py)
 

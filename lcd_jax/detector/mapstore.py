@@ -57,8 +57,12 @@ def save_map(detector, path: str) -> None:
     arrays["pending_keyframe"] = np.array([-1 if p[4] is None else int(p[4]) for p in d._pending], np.int8)
     if d._pending[0][3] is not None:
       arrays["pending_images"] = np.stack([p[3] for p in d._pending])
-  if d._images:
+  if d._images and all(im is not None for im in d._images):
     arrays["images"] = np.stack(d._images)
+  for key, history in (("rows_sequence", d._rows[True]), ("rows_queries", d._rows[False])):
+    if history:   # mode = sequence: the last queries' rows, so a resumed stream scores as an unbroken one
+      arrays[key] = np.concatenate(history).astype(np.float32)
+      arrays[key + "_lengths"] = np.array([len(r) for r in history], np.int64)
   prev = getattr(d.masker, "_prev", None) if isinstance(d.masker, MotionMasker) else None
   if prev is not None:
     arrays["motion_prev"] = prev
@@ -123,11 +127,12 @@ def load_map(path: str, model, *, masker=None, config_overrides: dict | None = N
     _restore_high(det._high_index, high, arrays.get("high_scales"), path)
   if det._low_index is not None and n:
     det._low_index.add(low)
-  if "images" in arrays:
-    det._images = list(arrays["images"])
-  require(not det.config.geometric.enabled or len(det._images) == n,
-          f"{path}: geometric verification is on but the map holds no frames; "
-          "rebuild the map with geometric verification enabled")
+  for key, in_sequence in (("rows_sequence", True), ("rows_queries", False)):
+    if key in arrays:
+      ends = np.cumsum(arrays[key + "_lengths"])
+      det._rows[in_sequence] = [np.asarray(r, np.float32) for r in np.split(arrays[key], ends[:-1])]
+  if det.config.geometric.enabled:   # a map saved without frames resumes with its loops unverified
+    det._images = list(arrays["images"]) if "images" in arrays else [None] * n
   if "mu_low" in arrays:
     det.set_center(arrays["mu_low"], arrays["mu_high"])
   for i in range(int(header.get("n_pending", 0))):

@@ -9,6 +9,7 @@ checkpoints and exact resume.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import os
@@ -136,16 +137,22 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
   step = start
   t0, images_since, train_seconds = time.perf_counter(), 0, 0.0
   last = {}
+  in_flight = collections.deque()  # metrics of the dispatched steps not yet waited for
   try:
     with open(metrics_path, "a") as log:
       while step < end:
         batch = jax.device_put(task.get_batch(data, config, step), batch_sharding)
+        if len(in_flight) == 2:
+          # At most two steps queued: the next batch is still prepared during compute, but the bar
+          # follows finished steps and a log fetch waits for two steps, not for a long queue.
+          jax.block_until_ready(in_flight.popleft())
         state, metrics = step_fn(state, batch, step_rng)
+        in_flight.append(metrics)
         step += 1
         images_since += int(config.batch_size)
         bar.update(1)
         if step % int(config.log_every) == 0 or step == end:
-          metrics = jax.device_get(metrics)  # fetched only here, so steps stay asynchronous
+          metrics = jax.device_get(metrics)  # fetched only here, so the host does not wait for every step
           dt = time.perf_counter() - t0
           train_seconds += dt
           last = {"step": step, **{k: float(v) for k, v in metrics.items()},
