@@ -143,8 +143,8 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
       while step < end:
         batch = jax.device_put(task.get_batch(data, config, step), batch_sharding)
         if len(in_flight) == 2:
-          # At most two steps queued: the next batch is still prepared during compute, but the bar
-          # follows finished steps and a log fetch waits for two steps, not for a long queue.
+          # Two steps in flight at most: batches are still prepared during compute, but the bar follows
+          # the finished steps and a log fetch waits for two steps, not for a queue of log_every.
           jax.block_until_ready(in_flight.popleft())
         state, metrics = step_fn(state, batch, step_rng)
         in_flight.append(metrics)
@@ -152,7 +152,7 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
         images_since += int(config.batch_size)
         bar.update(1)
         if step % int(config.log_every) == 0 or step == end:
-          metrics = jax.device_get(metrics)  # fetched only here, so the host does not wait for every step
+          metrics = jax.device_get(metrics)  # fetched only here, so steps stay asynchronous
           dt = time.perf_counter() - t0
           train_seconds += dt
           last = {"step": step, **{k: float(v) for k, v in metrics.items()},
