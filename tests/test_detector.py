@@ -430,3 +430,49 @@ def test_measure_latency_reports_percentiles(encoder):
   out = measure_latency(det, n_map=300, n_queries=20, warmup=3)
   assert 0 < out["p50_ms"] <= out["p95_ms"]
   assert out["n_map"] == 300 and out["n_keyframes"] >= 60
+
+
+SEQ_WORLD = "synthetic:frames=160,seed=0,blocks=2,loops=2,speed=0.5,size=48x96,exclude=20"
+
+
+@pytest.fixture(scope="module")
+def seq_world():
+  from lcd_jax.data.specs import load_dataset
+  return load_dataset(SEQ_WORLD)
+
+
+def test_sequence_mode_equals_offline_sequence_and_verification(encoder, seq_world):
+  """The online default pipeline (row, sequence, top-k ORB re-rank) picks the same candidate
+  with the same score as `lcd eval --seq 5 --verify 3` on the same descriptors."""
+  from lcd_jax.detector.evaluate import process_sequence
+  from lcd_jax.eval import runner
+  det = LoopDetector({"mode": "sequence", "center": "none", "exclude": 20, "sequence": 5, "verify_top_k": 3,
+                      "threshold": -1e9}, encoder)
+  online = process_sequence(det, seq_world.frames, progress=False)
+  low, _ = encoder.many(seq_world.frames)
+  res, _, skipped = runner.staged_result(low @ low.T, seq_world, runner.Stages(seq=5, verify=3), verbose=False)
+  assert skipped is None and det.geometry_skipped is None
+  ok = res["candidates"] >= 0
+  assert ok.sum() > 100
+  np.testing.assert_array_equal(online.raw_candidates, res["candidates"])
+  np.testing.assert_allclose(online.raw_scores[ok], res["scores"][ok], rtol=0, atol=1e-4)
+  assert np.all(online.candidates == online.raw_candidates)     # threshold -1e9: every best match is reported
+
+
+def test_sequence_mode_resumes_from_a_saved_map_identically(encoder, seq_world, tmp_path):
+  """The last queries' rows travel with the map: a resumed stream reports what an unbroken one does."""
+  cfg = {"mode": "sequence", "center": "none", "exclude": 20, "sequence": 6, "threshold": 1.0}
+  low, high = encoder.many(seq_world.frames)
+  frames = seq_world.frames
+
+  def stream(det, lo, hi):
+    return [det.add_features(low[i], high[i], t=i, image=frames[i]).detection for i in range(lo, hi)]
+
+  key = lambda ds: [None if d is None else (d.query, d.match, d.verified, round(d.score, 5)) for d in ds]
+  expected = stream(LoopDetector(cfg, encoder), 0, 160)
+  assert sum(d is not None for d in expected) >= 5
+  det = LoopDetector(cfg, encoder)
+  first = stream(det, 0, 90)
+  det.save(str(tmp_path / "map.npz"))
+  resumed = load_map(str(tmp_path / "map.npz"), encoder)
+  assert key(first + stream(resumed, 90, 160)) == key(expected)

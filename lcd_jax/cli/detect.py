@@ -37,7 +37,11 @@ def add_arguments(p):
   p.add_argument("--gamma", type=float, help="Data(L) threshold (loop acceptance)")
   p.add_argument("--exclude", type=int, help="exclusion window in frames (default: the dataset's, else the config's)")
   p.add_argument("--consistency", type=int, help="k consecutive agreeing detections before a loop is reported")
-  p.add_argument("--mode", choices=("two_tier", "single"), help="two_tier (seed 001) or single-stage Data(L) search")
+  p.add_argument("--mode", choices=("sequence", "two_tier", "single"),
+                 help="sequence (default: sequence-matched, verified), two_tier (seed 001) or single (Data(L) argmax)")
+  p.add_argument("--threshold", type=float,
+                 help="mode sequence: report loops scoring >= T (default: the model's calibrated threshold, "
+                      "fitted once on its validation data into WORKDIR/detector_calibration.json)")
   p.add_argument("--mask", help="dynamic-object masking: none | motion | segmenter:WORKDIR")
   p.add_argument("--fill", choices=("mean", "inpaint"), help="how masked pixels are filled")
   p.add_argument("--geometric", action="store_true", help="verify loops with ORB + RANSAC fundamental matrix")
@@ -124,14 +128,15 @@ def run(args) -> int:
   if args.load_map:
     det = LoopDetector.load(args.load_map, model, config_overrides=_cli_overrides(args) or None)
   else:
-    det = LoopDetector(config, model)
-    if det.config.center == "mean":
-      from lcd_jax.detector.evaluate import calibration_frames
-      frames = calibration_frames(model, args.calibrate)
-      if frames is not None:
-        det.calibrate(frames)
+    from lcd_jax.detector.calibration import make_detector
+    given = args.threshold if args.threshold is not None else (
+        float(config.threshold) if any(o.startswith("--config.threshold") for o in args.overrides or []) else None)
+    det, threshold_source = make_detector(model, config, workdir=args.workdir, threshold=given,
+                                          centre_frames=args.calibrate, progress=progress)
 
   metrics = None
+  if args.load_map:
+    threshold_source = "map"
   if len(det) == 0:
     from lcd_jax.detector.evaluate import evaluate_result, process_sequence
     r = process_sequence(det, dataset.frames, dataset.queries if cross else None, online=not args.batch,
@@ -161,6 +166,8 @@ def run(args) -> int:
                                         "ungated_r_at_1", "ungated_r_at_100p", "n_keyframes")},
              "alpha": float(det.config.alpha), "beta": float(det.config.beta), "gamma": float(det.config.gamma),
              "exclude": int(metrics["exclude"]), "mode": str(det.config.mode), "mask": str(det.config.mask),
+             "threshold": float(det.config.threshold), "threshold_source": threshold_source,
+             "verify_skipped": det.geometry_skipped,
              "timing": "batch" if args.batch else "online"}
       atomic_write_json(args.json_path, {"dataset": spec, "protocol": dataset.protocol,
                                          "n_frames": int(metrics["n_frames"]), "rows": [row]})

@@ -1,0 +1,100 @@
+"""The detector's threshold, calibrated on the model's own held-out data, and a ready detector.
+
+Scores of `mode = sequence` are in standard deviations of each query's row plus the inlier
+bonus, so one threshold nearly suits every model; the calibrated one is the `QUANTILE` of
+the scores of false candidates (a wrong match, or any match of a query with no loop) on
+the validation splits of the datasets the model was trained on, which it has not seen.
+It is stored in `<workdir>/detector_calibration.json` with the settings it holds for.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+
+from lcd_jax.data import mixture
+from lcd_jax.data.dataset import IN_SEQUENCE
+from lcd_jax.detector.detector import LoopDetector
+from lcd_jax.detector.evaluate import calibration_frames, process_sequence
+from lcd_jax.errors import require
+from lcd_jax.eval.protocol import true_positive_mask
+from lcd_jax.io_utils import atomic_write_json
+
+FILE = "detector_calibration.json"
+QUANTILE = 0.99
+MAX_QUERIES = 1500    # per dataset part: enough for a 1% quantile, a few seconds each
+KEYS = ("mode", "sequence", "verify_top_k", "verify_weight", "center", "mask", "fill")
+
+
+def _settings(config) -> dict:
+  return {**{k: config[k] for k in KEYS}, "geometric": bool(config.geometric.enabled)}
+
+
+def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool = True) -> dict:
+  """{"threshold", "quantile", "n_false", "data", "settings"} from the model's validation splits."""
+  require(0.0 < quantile < 1.0, f"calibration quantile {quantile}: use a value in (0, 1)")
+  parts = [ds for ds in mixture.load_parts(model.config.data, split="val") if ds.gt is not None and ds.gt.any()]
+  require(len(parts) > 0, f"{model.config.data}: the model's training data has no validation split with loops "
+                          "to calibrate the detector on; pass --threshold T (or --config.threshold=T)")
+  cfg = config.copy_and_resolve_references()
+  cfg.threshold = -1e9   # every candidate verified: the scores as they would be just above the threshold
+  false_scores, names = [], []
+  centre = calibration_frames(model, "train") if cfg.center == "mean" else None
+  for ds in parts:
+    if ds.protocol == IN_SEQUENCE:
+      cfg.exclude = int(ds.exclude) if ds.exclude > 0 else int(cfg.exclude)
+      n = min(len(ds.frames), MAX_QUERIES)
+      frames, queries, gt = ds.frames[:n], None, np.tril(ds.gt[:n, :n], -1)
+    else:
+      n = min(len(ds.queries), MAX_QUERIES)
+      frames, queries, gt = ds.frames, ds.queries[:n], ds.gt[:n]
+    det = LoopDetector(cfg, model)
+    if centre is not None:
+      det.calibrate(centre)
+    r = process_sequence(det, frames, queries, progress=progress)
+    tol = ds.tolerance if ds.protocol == IN_SEQUENCE else 0
+    declared = r.raw_candidates >= 0
+    wrong = declared & ~true_positive_mask(r.raw_candidates, gt, tol)
+    false_scores.append(r.raw_scores[wrong])
+    names.append(ds.name)
+  scores = np.concatenate(false_scores)
+  require(len(scores) > 0, "calibration: no false candidate on the validation data; pass --threshold T")
+  return {"threshold": float(np.quantile(scores, quantile)), "quantile": quantile, "n_false": int(len(scores)),
+          "data": names, "settings": _settings(config)}
+
+
+def threshold_for(workdir: str, model, config, *, progress: bool = True) -> tuple[float, str]:
+  """(threshold, where it came from): `<workdir>/detector_calibration.json` when it holds for
+  `config`'s settings, else fitted now and written there (atomically)."""
+  import json
+  path = os.path.join(workdir, FILE)
+  if os.path.exists(path):
+    with open(path) as f:
+      saved = json.load(f)
+    if saved.get("settings") == _settings(config):
+      return float(saved["threshold"]), path
+  print(f"detector: calibrating the threshold on {model.config.data} (validation splits) -> {path}", file=sys.stderr)
+  fitted = fit_threshold(model, config, progress=progress)
+  atomic_write_json(path, fitted)
+  return fitted["threshold"], path
+
+
+def make_detector(model, config, *, workdir: str | None = None, threshold: float | None = None,
+                  centre_frames: str = "train", progress: bool = True) -> tuple[LoopDetector, str]:
+  """A detector for `model`, centred on `centre_frames` (train / none / a spec) and, in mode
+  sequence, with `threshold` or the model's calibrated one. Returns (detector, threshold source)."""
+  config = config.copy_and_resolve_references()
+  source = "config"
+  if config.mode == "sequence":
+    if threshold is not None:
+      config.threshold, source = float(threshold), "given"
+    elif workdir is not None:
+      config.threshold, source = threshold_for(workdir, model, config, progress=progress)
+  det = LoopDetector(config, model)
+  if det.config.center == "mean":
+    frames = calibration_frames(model, centre_frames)
+    if frames is not None:
+      det.calibrate(frames)
+  return det, source
