@@ -154,3 +154,116 @@ def test_cli_errors_are_one_line(tmp_path, loop_spec, capsys):
   assert "nothing to evaluate" in capsys.readouterr().err
   assert main(["eval", "--dataset", loop_spec, "--workdir", str(tmp_path / "nope")]) == 2
   assert "config.json" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- stages: --seq L, --verify K
+
+WORLD = "synthetic:frames=240,seed=0,blocks=2,loops=1,speed=0.5,size=32x64,exclude=20"
+
+
+@pytest.fixture(scope="module")
+def world():
+  return load_dataset(WORLD)
+
+
+def test_sequence_stage_row_equals_the_recomputed_metrics(world):
+  """Stages(seq=5) adds "hog+seq5", scored exactly as evaluate_similarity(sequence_similarity(S_hog))
+  with the dataset's window, or the overriding --exclude when given."""
+  from lcd_jax.eval import baselines, sequence
+  S = baselines.make_baseline("hog").similarity(world)
+  for exclude in (None, 30):
+    report = runner.evaluate(world, {"hog": runner.baseline_method("hog")}, exclude=exclude,
+                             stages=runner.Stages(seq=5), timing=False, verbose=False)
+    rows = report.summary["rows"]
+    assert [r["method"] for r in rows] == ["hog", "hog+seq5"]
+    assert all(list(r) == SCHEMA_ROW for r in rows) and rows[1]["ms_per_query"] is None
+    Z = sequence.sequence_similarity(S, in_sequence=True, exclude=exclude or world.exclude,
+                                     params=sequence.SequenceParams(length=5))
+    want = P.evaluate_similarity(Z, world, exclude=exclude)
+    got = report.metrics["hog+seq5"]
+    np.testing.assert_array_equal(got["candidates"], want["candidates"])
+    for key in ("r_at_1", "r_at_100p", "ap", "n_queries"):
+      assert got[key] == want[key], key
+      assert rows[1][key] == round(want[key], 6), key
+    assert got["exclude"] == (exclude or world.exclude)
+    assert report.metrics["hog"]["r_at_1"] == P.evaluate_similarity(S, world, exclude=exclude)["r_at_1"]
+  assert "hog+seq5" in report.similarity_preview
+
+
+def test_verify_stage_on_small_frames_is_skipped_with_the_reason(world):
+  """Frames 32 pixels high: "hog+seq5+geo3" records verify_skipped (naming the height) and falls back
+  to the sequence-matched scores."""
+  stages = runner.Stages(seq=5, verify=3)
+  assert stages.suffix() == "+seq5+geo3" and runner.Stages(verify=2).suffix() == "+geo2"
+  assert not runner.Stages().active and runner.Stages(verify=1).active
+  report = runner.evaluate(world, {"hog": runner.baseline_method("hog")}, stages=stages,
+                           timing=False, verbose=False)
+  plain, staged = report.summary["rows"]
+  assert staged["method"] == "hog+seq5+geo3"
+  assert "32 pixels high" in staged["verify_skipped"] and "verify_skipped" not in plain
+  seq_only = runner.evaluate(world, {"hog": runner.baseline_method("hog")}, stages=runner.Stages(seq=5),
+                             timing=False, verbose=False).summary["rows"][1]
+  assert {k: staged[k] for k in SCHEMA_ROW[1:]} == {k: seq_only[k] for k in SCHEMA_ROW[1:]}
+
+
+@pytest.fixture
+def big_loop(tmp_path):
+  """Two laps of 12 textured 96x192 places, the second lap shifted 6 pixels (ORB can verify these)."""
+  rng = np.random.default_rng(5)
+  places = np.stack([cv2.GaussianBlur((np.clip(cv2.resize(rng.random((24, 48)).astype(np.float32), (192, 96)),
+                                               0, 1) * 255).astype(np.uint8), (3, 3), 0) for _ in range(12)])
+  frames = np.concatenate([places, np.roll(places, 6, axis=2)])
+  gt = np.zeros((24, 24), bool)
+  gt[np.arange(12, 24), np.arange(12)] = True
+  path = tmp_path / "big.npz"
+  np.savez(path, images=frames, gt=gt)
+  return load_dataset(f"npz:{path},gt=gt,exclude=5")
+
+
+def test_verify_stage_reranks_to_the_revisited_place(big_loop):
+  """A similarity that ranks an unrelated place first and the true one second scores R@1 = 0;
+  re-ranking its top 2 by ORB inliers recovers every revisit (R@1 = 1)."""
+  def decoy(ds):
+    S = np.zeros(ds.gt.shape, np.float32)
+    p = np.arange(12)
+    S[12 + p, p] = 0.95
+    S[12 + p, (p + 6) % 12] = 1.0          # allowed (j <= i - 5) and 6 frames from the truth
+    return S
+
+  report = runner.evaluate(big_loop, {"decoy": decoy}, stages=runner.Stages(verify=2), timing=False,
+                           verbose=False)
+  plain, staged = report.summary["rows"]
+  assert staged["method"] == "decoy+geo2" and "verify_skipped" not in staged
+  assert plain["r_at_1"] == 0.0 and plain["n_queries"] == 12
+  assert staged["r_at_1"] == 1.0 and staged["n_queries"] == 12
+  np.testing.assert_array_equal(report.metrics["decoy+geo2"]["candidates"][12:], np.arange(12))
+
+
+def test_cli_seq_and_verify_rows(loop_spec, tmp_path, capsys):
+  """`lcd eval --seq 5` writes the plain and the "+seq5" rows; adding --verify on 32-pixel frames
+  records why verification was skipped in the JSON."""
+  out = tmp_path / "s.json"
+  assert main(["eval", "--dataset", loop_spec, "--baselines", "hog", "--seq", "5", "--json", str(out),
+               "--timing-queries", "3"]) == 0
+  rows = json.loads(out.read_text())["rows"]
+  assert [r["method"] for r in rows] == ["hog", "hog+seq5"]
+  assert all(list(r) == SCHEMA_ROW for r in rows)
+  assert rows[0]["ms_per_query"] > 0 and rows[1]["ms_per_query"] is None
+  assert rows[1]["r_at_1"] >= 0.8 and rows[1]["n_queries"] == 24
+  assert "hog+seq5" in capsys.readouterr().out
+  assert main(["eval", "--dataset", loop_spec, "--baselines", "raw", "--seq", "3", "--verify", "2",
+               "--json", str(out), "--timing-queries", "3"]) == 0
+  rows = json.loads(out.read_text())["rows"]
+  assert [r["method"] for r in rows] == ["raw", "raw+seq3+geo2"]
+  assert "32 pixels high" in rows[1]["verify_skipped"]
+  assert "32 pixels high" in capsys.readouterr().err
+
+
+def test_cli_bad_stage_flags_are_one_line_errors(loop_spec, capsys):
+  """--seq 0 and --verify -1 exit 2 with one line naming the flag."""
+  assert main(["eval", "--dataset", loop_spec, "--baselines", "raw", "--seq", "0"]) == 2
+  err = capsys.readouterr().err.strip()
+  assert "--seq 0" in err and "must be >= 1" in err and len(err.splitlines()) == 1
+  assert main(["eval", "--dataset", loop_spec, "--baselines", "raw", "--verify", "-1"]) == 2
+  err = capsys.readouterr().err.strip()
+  assert "--verify -1" in err and len(err.splitlines()) == 1
