@@ -1,4 +1,5 @@
-"""Seed 000's ablation: loss (contrastive, triplet, BCE) x start (scratch, autoencoder encoder) x seeds.
+"""Seed 000's ablation: loss (contrastive, triplet, BCE, triplet on the learned Mahalanobis distance)
+x start (scratch, autoencoder encoder) x seeds.
 
 lcd sweep --config configs/ablation_siamese.py --workdir runs/ablation \\
     --config.data=nordland:../shared/datasets/nordland64/nordland64_A.npz [--where seed=0]
@@ -43,5 +44,9 @@ def get_config() -> ml_collections.ConfigDict:
 
 
 def get_sweep() -> list[dict]:
-  return [{"loss": loss, "model.head": head, "margin": margin, "init": init, "seed": seed}
-          for loss, head, margin in LOSSES for init in INITS for seed in SEEDS]
+  points = [{"loss": loss, "model.head": head, "margin": margin, "init": init, "seed": seed}
+            for loss, head, margin in LOSSES for init in INITS for seed in SEEDS]
+  # Seed 000's learned custom distance: triplets on a Mahalanobis distance (a learned matrix L).
+  points += [{"loss": "triplet", "model.head": "embedding", "model.distance": "mahalanobis", "margin": 0.3,
+              "init": init, "seed": seed} for init in INITS for seed in SEEDS]
+  return points

@@ -58,6 +58,7 @@ def test_ablation_sweep_structure():
   assert combos == {(l, i) for l in ("contrastive", "triplet", "bce") for i in ("scratch", "autoencoder")}
   assert all((p["model.head"] == "concat") == (p["loss"] == "bce") for p in points)
   assert len({p["seed"] for p in points}) >= 2
+  assert {p["init"] for p in points if p.get("model.distance") == "mahalanobis"} == {"scratch", "autoencoder"}
 
 
 def test_run_sweep_end_to_end_with_fake_trainer(tmp_path):
@@ -72,7 +73,7 @@ def test_run_sweep_end_to_end_with_fake_trainer(tmp_path):
   ae_dir = str(out / "autoencoder")
   for task, name, init_from in fake.calls[1:]:
     assert init_from == (ae_dir if "init-autoencoder" in name else None), name
-  assert len(fake.calls) == 1 + 12
+  assert len(fake.calls) == 1 + 16
   # the crashed point is reported, with its traceback, and the others ran
   by_name = {r["name"]: r for r in rows}
   crashed = by_name["loss-triplet_head-embedding_margin-0.3_init-scratch_seed-1"]
@@ -83,7 +84,7 @@ def test_run_sweep_end_to_end_with_fake_trainer(tmp_path):
 
   with open(out / "summary.csv", newline="") as f:
     table = list(csv.DictReader(f))
-  assert len(table) == 1 + 12
+  assert len(table) == 1 + 16
   assert {"loss", "init", "seed", "r_at_1", "pair_f1", "pair_roc_auc", "train_seconds"} <= set(table[0])
   md = (out / "summary.md").read_text()
   assert "Mean ± std over seeds" in md and "failed" in md
