@@ -38,6 +38,7 @@ GAMMAS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 
 def get_config() -> ml_collections.ConfigDict:
   c = default_config()
+  c.mode = "two_tier"              # seed 001's pipeline: the one alpha and gamma gate
   c.beta = 0.6                     # fixed, as in the paper
   return c
 

@@ -23,7 +23,7 @@ import ml_collections
 
 from lcd_jax.config_utils import load_module
 
-WORLDS = "synthetic:frames=1200,seed=1;synthetic:frames=1200,seed=2;synthetic:frames=1200,seed=3"
+WORLDS = "synthetic:frames=2000,seed=1;synthetic:frames=2000,seed=2;synthetic:frames=2000,seed=3"   # val fifths have loops
 
 
 def real_parts(shared: str) -> str:

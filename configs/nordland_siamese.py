@@ -62,7 +62,7 @@ after choosing: R@1 0.5485 (294 of 536 queries), AP 0.314, vs HOG 0.2743 (147), 
 +-0.015). The run takes 4.5 min (4 m 28 s wall, 4.2 min of it training) on this
 2-core machine shared with other work (load average 2.3-3.6 during the run); 7 ms / query.
 
-Learned whitening (session 5; same tuning slice: that recipe trained once with
+Learned whitening (2026-12-13e; same tuning slice: that recipe trained once with
 --config.tune_fraction=0.25, then linear maps fitted on the training frames' summer / winter
 pairs and scored post hoc; R@1 (AP)):
   the recipe as it was ........................................ 0.733 (0.627), net alone 0.632

@@ -11,7 +11,7 @@ fifth of world 1, 0.349 on world 0 (HOG 0.570, raw 0.333, the autoencoder's
 code ~0.10). A wider encoder ((16,), (32,), (64,)) at 48x168, 800 steps,
 reached 0.750 on world 1's last fifth but only 0.441 on world 0: it learns
 world 1's textures, not places; more worlds, not more steps, is what would help.
-Session 5: the embedding whitened by a map fitted on world 1's loop pairs after training
+2026-12-13e: the embedding whitened by a map fitted on world 1's loop pairs after training
 (model.whiten = pairs, chosen on Nordland's tuning slice, tried here once): on world 0
 R@1 0.335 -> 0.417, AP 0.118 -> 0.198; the demo's detector 0.181 -> 0.249 (AP 0.063 -> 0.133).
 """

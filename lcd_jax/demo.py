@@ -50,7 +50,9 @@ def run_demo(workdir: str = "runs/demo", *, steps: int | None = None, train_spec
   dataset = load_dataset(eval_spec)
   methods = {"model": runner.model_method(model)}
   methods.update({b: runner.baseline_method(b) for b in baselines})
-  report = runner.evaluate(dataset, methods, stages=stages)
+  # Sequence matching and verification for the model and the strongest baseline (the ORB checks
+  # take ~30 s a method here).
+  report = runner.evaluate(dataset, methods, stages=stages, staged_methods=("model", "hog"))
   if detector:
     print("demo: 4/4 streaming it through the online detector")
     report.summary["rows"].insert(2, detector_row(model, model_dir, dataset))

@@ -11,6 +11,7 @@ Frames smaller than `min_source_height` carry too little detail for ORB (Nordlan
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import cv2
 import numpy as np
@@ -23,7 +24,7 @@ class GeometricParams:
   n_features: int = 500
   ratio: float = 0.8               # Lowe's ratio test
   ransac_threshold: float = 2.0    # pixels (of the upscaled image)
-  min_inliers: int = 12            # verified when at least this many matches agree
+  min_inliers: int = 20            # verified when at least this many matches agree (unrelated textures reach 11-15)
   min_height: int = 192            # small frames are upscaled to this height before ORB
   min_source_height: int = 48      # frames lower than this are not verified (too little detail)
 
@@ -116,14 +117,17 @@ def inlier_score(inliers: int, params: GeometricParams = GeometricParams()) -> f
 
 
 def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *, k: int = 5,
-           weight: float = 2.0, params: GeometricParams = GeometricParams(), progress: bool = False):
+           weight: float = 2.0, params: GeometricParams = GeometricParams(), progress: bool = False,
+           workers: int | None = None):
   """Each query's top-k candidates of S (-inf = not allowed) re-scored by geometry.
 
   score = S[q, j] + weight * inlier_score(inliers(q, j)); the best of the k is the
   query's candidate. S should be on a per-query standardised scale (`eval.sequence`),
-  so that `weight` means the same for every descriptor. Returns (candidates_M with -1
-  for none, scores_M, inliers_M of the chosen candidate).
+  so that `weight` means the same for every descriptor. OpenCV releases the GIL, so the
+  queries are checked on `workers` threads (default: one per core). Returns (candidates_M
+  with -1 for none, scores_M, inliers_M of the chosen candidate).
   """
+  from concurrent.futures import ThreadPoolExecutor
   from tqdm import tqdm
   S_MxN = np.asarray(S_MxN)
   m = len(S_MxN)
@@ -131,18 +135,31 @@ def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *
   k = min(int(k), S_MxN.shape[1])
   top = np.argpartition(-S_MxN, k - 1, axis=1)[:, :k]
   top_s = np.take_along_axis(S_MxN, top, 1)
+  same = query_frames is db_frames
   q_cache = FeatureCache(query_frames, params)
-  db_cache = q_cache if query_frames is db_frames else FeatureCache(db_frames, params)
-  candidates = np.full(m, -1, np.int64)
-  scores = np.full(m, -np.inf, np.float64)
-  inliers = np.zeros(m, np.int64)
-  for i in tqdm(range(m), desc="verify", unit="query", disable=not progress, dynamic_ncols=True):
-    best = -np.inf
+  db_cache = q_cache if same else FeatureCache(db_frames, params)
+  workers = workers or os.cpu_count() or 1
+
+  def one(i: int):
+    best = (-1, -np.inf, 0)
     for j, s in zip(top[i], top_s[i]):
       if not np.isfinite(s):
         continue
       n_in = verify_features(q_cache[i], db_cache[j], params).inliers
       fused = float(s) + weight * inlier_score(n_in, params)
-      if fused > best:
-        best, candidates[i], scores[i], inliers[i] = fused, j, fused, n_in
+      if fused > best[1]:
+        best = (int(j), fused, n_in)
+    return best
+
+  needed = np.unique(top[np.isfinite(top_s)])
+  with ThreadPoolExecutor(workers) as pool:
+    # Every frame's features first, each by one thread (then the checks only read the caches).
+    list(pool.map(lambda j: db_cache[j], needed))
+    if not same:
+      list(pool.map(lambda i: q_cache[i], range(m)))
+    results = list(tqdm(pool.map(one, range(m)), total=m, desc="verify", unit="query", disable=not progress,
+                        dynamic_ncols=True))
+  candidates = np.array([r[0] for r in results], np.int64).reshape(m)
+  scores = np.array([r[1] for r in results], np.float64).reshape(m)
+  inliers = np.array([r[2] for r in results], np.int64).reshape(m)
   return candidates, scores, inliers

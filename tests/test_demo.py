@@ -12,11 +12,15 @@ def test_demo_writes_every_output(tmp_path):
   summary = run_demo(workdir, steps=3, train_spec="synthetic:frames=300,seed=1,blocks=2,loops=3,speed=0.5,size=32x64,exclude=20",
                      eval_spec="synthetic:frames=240,seed=0,blocks=2,loops=1,speed=0.5,size=32x64,exclude=20", baselines=("raw",), overrides={"model.input_size": (32, 64), "batch_size": 8})
   methods = [r["method"] for r in summary["rows"]]
-  assert methods[:2] == ["model", "detector"] and "raw" in methods
+  assert methods[:3] == ["model", "model+seq10+geo5", "detector"] and "raw" in methods
+  staged = summary["rows"][1]
+  assert "32 pixels high" in staged["verify_skipped"]   # frames this small are not verified, and the row says so
   for name in ("eval.json", "eval_pr.png", "eval_similarity.png", "world_frames.png", "world_gt.png",
                "model/config.json", "model/train_summary.json"):
     assert os.path.getsize(os.path.join(workdir, name)) > 0, name
   with open(os.path.join(workdir, "eval.json")) as f:
     written = json.load(f)
   assert [r["method"] for r in written["rows"]] == methods
-  assert all(0.0 <= r["r_at_1"] <= 1.0 for r in written["rows"])
+  assert written["rows"] == summary["rows"]
+  det = summary["rows"][2]
+  assert det["threshold"] == 2.5   # no held-out loops in the tiny training world: the config's threshold

@@ -32,7 +32,7 @@ def read_csv(path):
 def test_detect_writes_csv_json_and_map_then_resumes(workdir, tmp_path, capsys):
   out, js, mp = str(tmp_path / "loops.csv"), str(tmp_path / "m.json"), str(tmp_path / "map.npz")
   rc = main(["detect", "--workdir", workdir, "--dataset", WORLD, "--out", out, "--json", js, "--save-map", mp,
-             "--alpha", "-1", "--gamma", "0", "--consistency", "1", "--no-progress"])
+             "--mode", "two_tier", "--alpha", "-1", "--gamma", "0", "--consistency", "1", "--no-progress"])
   assert rc == 0
   rows = read_csv(out)
   assert rows[0] == ["query", "match", "score", "verified"]
@@ -70,7 +70,7 @@ def test_detect_on_an_image_folder_and_errors(workdir, tmp_path, capsys):
     Image.fromarray(base[i % 6]).save(folder / f"f{i}.png")
   out = str(tmp_path / "loops.csv")
   rc = main(["detect", "--workdir", workdir, "--images", str(folder), "--out", out, "--exclude", "6",
-             "--alpha", "0.9", "--gamma", "0.99", "--consistency", "1", "--no-progress"])
+             "--mode", "two_tier", "--alpha", "0.9", "--gamma", "0.99", "--consistency", "1", "--no-progress"])
   assert rc == 0
   body = read_csv(out)[1:]
   # Only key frames are reachable through Data(H): here every other frame (random images).
@@ -84,6 +84,24 @@ def test_detect_on_an_image_folder_and_errors(workdir, tmp_path, capsys):
   assert rc == 2 and "config.json" in err and len(err.strip().splitlines()) == 1
   rc = main(["detect", "--workdir", workdir, "--images", str(folder), "--out", out, "--mask", "wat"])
   assert rc == 2 and "--mask" in capsys.readouterr().err
+
+
+def test_detect_default_pipeline_threshold_and_its_source(workdir, tmp_path, capsys):
+  """Default mode (sequence + verification): --threshold is used as given; without it the model's
+  calibration is tried and, with no held-out loops in its training data, the config's threshold is
+  used with the reason in the JSON; small frames are reported unverified, with the reason."""
+  js = str(tmp_path / "m.json")
+  rc = main(["detect", "--workdir", workdir, "--dataset", WORLD, "--json", js, "--threshold", "-100", "--no-progress"])
+  assert rc == 0
+  row = json.load(open(js))["rows"][0]
+  assert row["mode"] == "sequence" and row["threshold"] == -100.0 and row["threshold_source"] == "given"
+  assert "32 pixels high" in row["verify_skipped"]
+  # Every query reports its best match once half a 10-query trajectory can see the map (frame 24 on).
+  assert row["n_declared"] == 240 - 24
+  rc = main(["detect", "--workdir", workdir, "--dataset", WORLD, "--json", js, "--no-progress"])
+  row = json.load(open(js))["rows"][0]
+  assert rc == 0 and row["threshold"] == 2.5 and "no validation split with loops" in row["threshold_source"]
+  assert row["n_declared"] < 240 - 24
 
 
 def test_detect_sweep_prints_table_one(workdir, tmp_path, capsys):

@@ -65,7 +65,7 @@ def test_params_of_reads_a_subset():
   assert p.n_features == GeometricParams().n_features and p.min_source_height == 48
   c = ml_collections.ConfigDict({"min_source_height": 16, "ransac_threshold": 3, "required": False})
   q = GeometricParams.of(c)
-  assert q.min_source_height == 16 and q.ransac_threshold == 3.0 and q.min_inliers == 12
+  assert q.min_source_height == 16 and q.ransac_threshold == 3.0 and q.min_inliers == 20
   assert GeometricParams.of({}) == GeometricParams()
 
 

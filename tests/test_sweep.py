@@ -101,7 +101,7 @@ def test_run_sweep_end_to_end_with_fake_trainer(tmp_path):
   assert [c[1] for c in fake2.calls] == [crashed["name"]]
   statuses = {r["name"]: r["status"] for r in rows2}
   assert statuses[crashed["name"]] == "done"
-  assert sum(s == "done (cached)" for s in statuses.values()) == 11
+  assert sum(s == "done (cached)" for s in statuses.values()) == 15
   assert sweep.read_summary(str(out / "summary.csv"))[1]["r_at_1"] is not None
 
 

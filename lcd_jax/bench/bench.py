@@ -330,19 +330,21 @@ def storage(ctx: Context) -> dict:
 
 
 def detector(ctx: Context) -> dict:
-  """Online detector, per frame at batch 1 (mask + encode + Data(H) search + Data(L) verify +
-  insert) with 10k frames already in the map: p50 / p95 ms, two-tier and single-stage."""
+  """Online detector, per frame at batch 1 with 10k frames already in the map: p50 / p95 ms of
+  the default pipeline (encode + Data(L) row + sequence score + ORB checks of candidates that can
+  reach the threshold + insert), of seed 001's two-tier and of single-stage search."""
   from lcd_jax.detector.detector import LoopDetector
   from lcd_jax.detector.latency import measure_latency
   module, variables = ctx.model()
   n_map, n_queries = (2_000, 40) if ctx.quick else (10_000, 200)
   out = {}
-  for mode in ("two_tier", "single"):
+  for mode in ("sequence", "two_tier", "single"):
     det = LoopDetector({"mode": mode, "center": "none"}, (module, variables, IMAGE_SIZE))
     r = measure_latency(det, n_map=n_map, n_queries=n_queries)
     out[mode] = r
     ctx.log(f"  detector {mode:8s} n_map={n_map:,}: p50 {r['p50_ms']:.2f} ms, p95 {r['p95_ms']:.2f} ms")
-  return {"detector": {"p50_ms": out["two_tier"]["p50_ms"], "p95_ms": out["two_tier"]["p95_ms"],
+  return {"detector": {"p50_ms": out["sequence"]["p50_ms"], "p95_ms": out["sequence"]["p95_ms"],
+                       "two_tier_p50_ms": out["two_tier"]["p50_ms"], "two_tier_p95_ms": out["two_tier"]["p95_ms"],
                        "single_p50_ms": out["single"]["p50_ms"], "single_p95_ms": out["single"]["p95_ms"],
                        "n_map": n_map, "n_keyframes": out["two_tier"]["n_keyframes"], "image_size": list(IMAGE_SIZE)}}
 

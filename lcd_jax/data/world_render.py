@@ -2,7 +2,7 @@
 
 `render_batch` is pure and un-jitted; `jitted_renderer(...)` returns the cached
 `jax.jit` of it for one static configuration (image size, field of view, with or
-without moving objects), so a session compiles each shape once.
+without moving objects), so a process compiles each shape once.
 
 Per frame the renderer takes a pose (x, y, heading) and a "look": the appearance
 of that moment (season, exposure gain, gamma, sensor-noise sigma, per-face sun

@@ -18,7 +18,7 @@ from lcd_jax.data import mixture
 from lcd_jax.data.dataset import IN_SEQUENCE
 from lcd_jax.detector.detector import LoopDetector
 from lcd_jax.detector.evaluate import calibration_frames, process_sequence
-from lcd_jax.errors import require
+from lcd_jax.errors import LcdError, require
 from lcd_jax.eval.protocol import true_positive_mask
 from lcd_jax.io_utils import atomic_write_json
 
@@ -91,7 +91,11 @@ def make_detector(model, config, *, workdir: str | None = None, threshold: float
     if threshold is not None:
       config.threshold, source = float(threshold), "given"
     elif workdir is not None:
-      config.threshold, source = threshold_for(workdir, model, config, progress=progress)
+      try:
+        config.threshold, source = threshold_for(workdir, model, config, progress=progress)
+      except LcdError as e:   # no held-out data with loops: the config's threshold, and why
+        source = f"config ({e})"
+        print(f"detector: threshold {float(config.threshold)} from the config: {e}", file=sys.stderr)
   det = LoopDetector(config, model)
   if det.config.center == "mean":
     frames = calibration_frames(model, centre_frames)

@@ -58,7 +58,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.geometric.n_features = 500
   c.geometric.ratio = 0.8          # Lowe ratio test
   c.geometric.ransac_threshold = 2.0
-  c.geometric.min_inliers = 12
+  c.geometric.min_inliers = 20     # unrelated textures reach 11-15 inliers by chance
   c.geometric.min_height = 192     # small frames are upscaled to this height before ORB
   c.geometric.min_source_height = 48
   return c

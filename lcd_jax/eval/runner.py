@@ -159,14 +159,14 @@ def _row(name: str, res: dict, ms) -> dict:
 
 def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tolerance: int | None = None,
              timing_queries: int | None = DEFAULT_TIMING_QUERIES, timing: bool = True,
-             verbose: bool = True, stages: Stages = Stages()) -> EvalReport:
+             verbose: bool = True, stages: Stages = Stages(), staged_methods=None) -> EvalReport:
   """Evaluates every method on `dataset` per PROTOCOL.md.
 
   methods: {name: Method | similarity_fn}. exclude / tolerance override the
   dataset's (in-sequence only). timing_queries: queries timed for
   ms_per_query (evenly spaced; None or 0: all); timing=False skips timing.
-  stages: with sequence matching and / or verification on, every method gets a second
-  row, "<name>+seqL+geoK", scored after them.
+  stages: with sequence matching and / or verification on, every method (or only those
+  named in `staged_methods`) gets a second row, "<name>+seqL+geoK", scored after them.
   """
   require(len(methods) > 0, "nothing to evaluate: name --baselines and/or a --workdir")
   require(dataset.gt is not None,
@@ -187,7 +187,7 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
     metrics[name] = res
     in_seq_exclude = res["exclude"] if dataset.protocol == IN_SEQUENCE else None
     previews[name] = _downsample_for_plot(S, in_seq_exclude)
-    if stages.active:
+    if stages.active and (staged_methods is None or name in staged_methods):
       staged = name + stages.suffix()
       t0 = time.perf_counter()
       res, Z, skipped = staged_result(S, dataset, stages, exclude=exclude, tolerance=tolerance, verbose=verbose)
