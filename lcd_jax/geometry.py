@@ -86,9 +86,9 @@ def verify_features(a: Features, b: Features, params: GeometricParams = Geometri
     return GeometryResult(False, 0, len(good))
   src = a.points_Nx2[[m.queryIdx for m in good]]
   dst = b.points_Nx2[[m.trainIdx for m in good]]
-  # 300 iterations: the inlier counts of 1000 (within ~1) at a third of the time; LO-RANSAC (USAC)
-  # is faster still but fits ~14 inliers to unrelated images' matches.
-  F, inl = cv2.findFundamentalMat(src, dst, cv2.FM_RANSAC, params.ransac_threshold, 0.99, 300)
+  # 100 iterations: world 1's re-ranked R@1 / AP as with 300 (0.658 / 0.631 vs 0.660 / 0.633) in two
+  # thirds of the time; LO-RANSAC (USAC) is faster still but fits ~14 inliers to unrelated matches.
+  F, inl = cv2.findFundamentalMat(src, dst, cv2.FM_RANSAC, params.ransac_threshold, 0.99, 100)
   n_in = int(inl.sum()) if F is not None and inl is not None else 0
   return GeometryResult(n_in >= params.min_inliers, n_in, len(good))
 

@@ -329,7 +329,7 @@ class SeqSlam(Baseline):
   ratio_window: int = 10
   partial: bool = False
   name: str = "seqslam"
-
+  sequential = True   # a sequence matcher itself: `lcd eval --seq` is not applied on top
   def __post_init__(self):
     require(self.score in ("cost", "ratio"), f"seqslam score must be cost or ratio, got {self.score!r}")
     require(self.length >= 1, f"seqslam length must be >= 1, got {self.length}")

@@ -31,11 +31,12 @@ class Method:
   # query_timer(dataset) prepares the database and returns step(i): one query's
   # descriptor + search; None when the method cannot be timed per query.
   query_timer: Callable[[Dataset], Callable[[int], object]] | None = None
+  sequential: bool = False   # already matches sequences (SeqSLAM): `Stages.seq` is not applied again
 
 
 def baseline_method(name: str, **kwargs) -> Method:
   b = baselines_lib.make_baseline(name, **kwargs)
-  return Method(name, b.similarity, b.query_timer)
+  return Method(name, b.similarity, b.query_timer, sequential=getattr(b, "sequential", False))
 
 
 def model_method(model, name: str = "model", batch_size: int = 256) -> Method:
@@ -187,10 +188,11 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
     metrics[name] = res
     in_seq_exclude = res["exclude"] if dataset.protocol == IN_SEQUENCE else None
     previews[name] = _downsample_for_plot(S, in_seq_exclude)
-    if stages.active and (staged_methods is None or name in staged_methods):
-      staged = name + stages.suffix()
+    own = dataclasses.replace(stages, seq=1) if method.sequential else stages
+    if own.active and (staged_methods is None or name in staged_methods):
+      staged = name + own.suffix()
       t0 = time.perf_counter()
-      res, Z, skipped = staged_result(S, dataset, stages, exclude=exclude, tolerance=tolerance, verbose=verbose)
+      res, Z, skipped = staged_result(S, dataset, own, exclude=exclude, tolerance=tolerance, verbose=verbose)
       if verbose:
         print(f"eval: {staged}: R@1 {res['r_at_1']:.4f}  ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
       rows.append({**_row(staged, res, None), **({"verify_skipped": skipped} if skipped else {})})

@@ -46,8 +46,9 @@ def allowed_mask(m: int, n: int, exclude: int | None) -> np.ndarray | None:
 
 
 def standardise_rows(S_MxN: np.ndarray, allowed_MxN: np.ndarray | None) -> np.ndarray:
-  """(S - row mean) / row std over each row's allowed entries; the others NaN."""
+  """(S - row mean) / row std over each row's allowed, finite entries; the others NaN."""
   S = np.array(S_MxN, np.float32)
+  S[~np.isfinite(S)] = np.nan   # a method's "no score" (-inf) is missing, like an excluded entry
   if allowed_MxN is not None:
     S[~allowed_MxN] = np.nan
   with np.errstate(invalid="ignore", divide="ignore"):
