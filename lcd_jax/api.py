@@ -23,7 +23,7 @@ from lcd_jax import checkpoint
 from lcd_jax.config_utils import from_json
 from lcd_jax.data import images as image_io
 from lcd_jax.errors import LcdError, require
-from lcd_jax.train.autoencoder import to_model_input
+from lcd_jax.models import build, init_params, to_model_input
 
 
 def encode(module, variables, images_BxHxW: jax.Array) -> jax.Array:
@@ -114,8 +114,8 @@ class Model:
 
 
 def load(workdir: str, step: int | None = None) -> Model:
-  """Config and parameters of the latest (or given) checkpoint in `workdir`."""
-  from lcd_jax.train import loop, tasks
+  """Config and parameters of the latest (or given) checkpoint in `workdir` (parameters only: the
+  optimiser state stays on disk)."""
   path = os.path.join(workdir, "config.json")
   require(os.path.isfile(path), f"{workdir}: no config.json here; pass the --workdir of a `lcd train` run")
   try:
@@ -125,6 +125,7 @@ def load(workdir: str, step: int | None = None) -> Model:
     raise LcdError(f"{path}: unreadable config ({e}); retrain or restore the file") from None
   require(checkpoint.latest_step(workdir) is not None,
           f"{workdir}: no finished checkpoint yet; train (or resume) with `lcd train --workdir {workdir}`")
-  state = checkpoint.restore_params(workdir, loop.abstract_state(config), step)
-  module = tasks.get(config.task).build_model(config)
-  return Model(config=config, module=module, variables={"params": jax.device_get(state.params)})
+  module = build(config.model)
+  abstract = jax.eval_shape(lambda r: init_params(module, config.model, r), jax.random.key(0))
+  params = checkpoint.restore_params_only(workdir, abstract, step)
+  return Model(config=config, module=module, variables={"params": jax.device_get(params)})

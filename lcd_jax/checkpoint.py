@@ -73,3 +73,23 @@ def restore_params(workdir: str, abstract_state, step: int | None = None):
   with manager(workdir) as mngr:
     return restore(mngr, abstract_state, step)
 
+
+
+def restore_params_only(workdir: str, abstract_params, step: int | None = None):
+  """The parameters alone (`state.params`) of a checkpoint, for inference: the optimiser state
+  is neither rebuilt nor read. Raises LcdError as `restore` does."""
+  step = latest_step(workdir) if step is None else int(step)
+  if step is None:
+    raise LcdError(f"{_directory(workdir)}: no checkpoint; train first with `lcd train --workdir ...`")
+  where = os.path.join(_directory(workdir), str(step))
+  item = {"params": _on_this_topology(abstract_params)}
+  restore_args = jax.tree.map(lambda a: ocp.ArrayRestoreArgs(sharding=a.sharding), item)
+  try:
+    with ocp.PyTreeCheckpointer() as ckptr:
+      out = ckptr.restore(os.path.join(where, "default"),
+                          args=ocp.args.PyTreeRestore(item=item, restore_args=restore_args, partial_restore=True))
+  except Exception as e:  # orbax raises many types for corrupt / mismatched data
+    msg = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
+    raise LcdError(f"{where}: checkpoint is corrupt or does not match config.json ({msg}); "
+                   "delete this step directory to fall back to an earlier one, or retrain") from None
+  return out["params"]

@@ -66,7 +66,7 @@ def detector_row(model, model_dir: str, dataset) -> dict:
   """The online detector (default config, the model's calibrated threshold) over `dataset`."""
   config = default_config()
   config.exclude = int(dataset.exclude) if dataset.exclude > 0 else int(config.exclude)
-  det, _ = make_detector(model, config, workdir=model_dir)
+  det, _ = make_detector(model, config, workdir=model_dir, image_size=dataset.image_size)
   result = process_sequence(det, dataset.frames, dataset.queries, online=True)
   m = evaluate_result(result, dataset, exclude=int(det.config.exclude))
   return {"method": "detector", **{k: round(float(m[k]), 6) for k in ("r_at_1", "r_at_100p", "ap")},

@@ -204,7 +204,7 @@ def test_input_norm_patch_inside_the_model(norm):
   """encode / features (what `lcd eval` uses) apply the same normalisation as training:
   the model on raw images equals its encoder run on patch-normalised ones."""
   from lcd_jax.models.siamese import patch_normalize
-  from lcd_jax.train.autoencoder import to_model_input
+  from lcd_jax.models import to_model_input
   config, module, variables = _model("embedding", **{"model.input_norm": norm, "model.patch_window": 4})
   assert variables["params"]["encoder"]["conv1"]["kernel"].shape[2] == (1 if norm == "patch" else 2)
   images = np.random.default_rng(2).integers(0, 256, (3, 16, 32), np.uint8)
@@ -241,7 +241,7 @@ def test_pixel_descriptor_and_fusion():
   plain = apply_overrides(config, {"model.pixel_weight": 0.0})
   from lcd_jax.train import siamese
   e = np.asarray(lcd_jax.encode_jit(siamese.build_model(plain), variables, images))
-  from lcd_jax.train.autoencoder import to_model_input
+  from lcd_jax.models import to_model_input
   p = np.asarray(pixel_descriptor(to_model_input(images), 4))
   sq = lambda v: ((v[:, None] - v[None]) ** 2).sum(-1)  # noqa: E731
   np.testing.assert_allclose(sq(z), (1 - w) * sq(e) + w * sq(p), atol=1e-5)
@@ -253,7 +253,7 @@ def test_pixel_descriptor_and_fusion():
 
 def test_tta_shifts_and_training_descriptor():
   from lcd_jax.models.siamese import hshift
-  from lcd_jax.train.autoencoder import to_model_input
+  from lcd_jax.models import to_model_input
   row = jnp.asarray([1.0, 2.0, 3.0]).reshape(1, 1, 3, 1)
   np.testing.assert_array_equal(np.asarray(hshift(row, 1)).ravel(), [2, 3, 3])
   np.testing.assert_array_equal(np.asarray(hshift(row, -1)).ravel(), [1, 1, 2])

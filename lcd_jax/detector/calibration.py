@@ -4,7 +4,9 @@ Scores of `mode = sequence` are in standard deviations of each query's row plus 
 bonus, so one threshold nearly suits every model; the calibrated one is the `QUANTILE` of
 the scores of false candidates (a wrong match, or any match of a query with no loop) on
 the validation splits of the datasets the model was trained on, which it has not seen.
-It is stored in `<workdir>/detector_calibration.json` with the settings it holds for.
+Frames too small to verify (Nordland's 64 x 32) never get the bonus, so they have a
+threshold of their own ("unverified" beside "verified"). Both are stored in
+`<workdir>/detector_calibration.json` with the settings they hold for.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import sys
 
 import numpy as np
 
+from lcd_jax import geometry
 from lcd_jax.data import mixture
 from lcd_jax.data.dataset import IN_SEQUENCE
 from lcd_jax.detector.detector import LoopDetector
@@ -32,15 +35,22 @@ def _settings(config) -> dict:
   return {**{k: config[k] for k in KEYS}, "geometric": bool(config.geometric.enabled)}
 
 
+def _kind(config, image_size) -> str:
+  """"verified" when the detector will check frames of this size geometrically, else "unverified"."""
+  usable, _ = geometry.usable(image_size, geometry.GeometricParams.of(config.geometric))
+  return "verified" if config.geometric.enabled and usable else "unverified"
+
+
 def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool = True) -> dict:
-  """{"threshold", "quantile", "n_false", "data", "settings"} from the model's validation splits."""
+  """{"thresholds": {kind: T}, "quantile", "n_false": {kind: n}, "data", "settings"} from the
+  model's validation splits (a kind without data is absent)."""
   require(0.0 < quantile < 1.0, f"calibration quantile {quantile}: use a value in (0, 1)")
   parts = [ds for ds in mixture.load_parts(model.config.data, split="val") if ds.gt is not None and ds.gt.any()]
   require(len(parts) > 0, f"{model.config.data}: the model's training data has no validation split with loops "
                           "to calibrate the detector on; pass --threshold T (or --config.threshold=T)")
   cfg = config.copy_and_resolve_references()
   cfg.threshold = -1e9   # every candidate verified: the scores as they would be just above the threshold
-  false_scores, names = [], []
+  false_scores, names = {"verified": [], "unverified": []}, []
   centre = calibration_frames(model, "train") if cfg.center == "mean" else None
   for ds in parts:
     if ds.protocol == IN_SEQUENCE:
@@ -57,42 +67,51 @@ def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool =
     tol = ds.tolerance if ds.protocol == IN_SEQUENCE else 0
     declared = r.raw_candidates >= 0
     wrong = declared & ~true_positive_mask(r.raw_candidates, gt, tol)
-    false_scores.append(r.raw_scores[wrong])
+    false_scores[_kind(cfg, ds.image_size)].append(r.raw_scores[wrong])
     names.append(ds.name)
-  scores = np.concatenate(false_scores)
-  require(len(scores) > 0, "calibration: no false candidate on the validation data; pass --threshold T")
-  return {"threshold": float(np.quantile(scores, quantile)), "quantile": quantile, "n_false": int(len(scores)),
-          "data": names, "settings": _settings(config)}
+  pools = {k: np.concatenate(v) for k, v in false_scores.items() if v and sum(len(a) for a in v)}
+  require(len(pools) > 0, "calibration: no false candidate on the validation data; pass --threshold T")
+  return {"thresholds": {k: float(np.quantile(v, quantile)) for k, v in pools.items()}, "quantile": quantile,
+          "n_false": {k: int(len(v)) for k, v in pools.items()}, "data": names, "settings": _settings(config)}
 
 
-def threshold_for(workdir: str, model, config, *, progress: bool = True) -> tuple[float, str]:
-  """(threshold, where it came from): `<workdir>/detector_calibration.json` when it holds for
-  `config`'s settings, else fitted now and written there (atomically)."""
+def threshold_for(workdir: str, model, config, image_size, *, progress: bool = True) -> tuple[float, str]:
+  """(threshold for frames of `image_size`, where it came from): `<workdir>/detector_calibration.json`
+  when it holds for `config`'s settings, else fitted now and written there (atomically)."""
   import json
   path = os.path.join(workdir, FILE)
+  saved = None
   if os.path.exists(path):
     with open(path) as f:
       saved = json.load(f)
-    if saved.get("settings") == _settings(config):
-      return float(saved["threshold"]), path
-  print(f"detector: calibrating the threshold on {model.config.data} (validation splits) -> {path}", file=sys.stderr)
-  fitted = fit_threshold(model, config, progress=progress)
-  atomic_write_json(path, fitted)
-  return fitted["threshold"], path
+    if saved.get("settings") != _settings(config) or "thresholds" not in saved:
+      saved = None
+  if saved is None:
+    print(f"detector: calibrating the threshold on {model.config.data} (validation splits) -> {path}",
+          file=sys.stderr)
+    saved = fit_threshold(model, config, progress=progress)
+    atomic_write_json(path, saved)
+  kind = _kind(config, image_size)
+  if kind in saved["thresholds"]:
+    return float(saved["thresholds"][kind]), f"{path} ({kind})"
+  other = next(iter(saved["thresholds"]))
+  return float(saved["thresholds"][other]), f"{path} ({other}: no {kind} frames in the calibration data)"
 
 
 def make_detector(model, config, *, workdir: str | None = None, threshold: float | None = None,
-                  centre_frames: str = "train", progress: bool = True) -> tuple[LoopDetector, str]:
+                  image_size=None, centre_frames: str = "train", progress: bool = True) -> tuple[LoopDetector, str]:
   """A detector for `model`, centred on `centre_frames` (train / none / a spec) and, in mode
-  sequence, with `threshold` or the model's calibrated one. Returns (detector, threshold source)."""
+  sequence, with `threshold` or the model's calibrated one for frames of `image_size` (H, W).
+  Returns (detector, threshold source)."""
   config = config.copy_and_resolve_references()
   source = "config"
   if config.mode == "sequence":
     if threshold is not None:
       config.threshold, source = float(threshold), "given"
     elif workdir is not None:
+      require(image_size is not None, "make_detector: pass image_size=(H, W) of the frames to pick the threshold")
       try:
-        config.threshold, source = threshold_for(workdir, model, config, progress=progress)
+        config.threshold, source = threshold_for(workdir, model, config, image_size, progress=progress)
       except LcdError as e:   # no held-out data with loops: the config's threshold, and why
         source = f"config ({e})"
         print(f"detector: threshold {float(config.threshold)} from the config: {e}", file=sys.stderr)

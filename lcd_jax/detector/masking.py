@@ -169,7 +169,7 @@ class SegmenterMasker:
   def __init__(self, model, dynamic_class: int = 3, dilate: int = 1):
     import jax
     import jax.numpy as jnp
-    from lcd_jax.train.autoencoder import to_model_input
+    from lcd_jax.models import to_model_input
     self.model = model
     self.dynamic_class, self.dilate = int(dynamic_class), int(dilate)
     self._size = tuple(int(v) for v in model.config.model.input_size)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
+
 from lcd_jax.errors import LcdError
 from lcd_jax.models.deconvnet import DeconvNetAE
 from lcd_jax.models.switch_pool import max_pool_with_switches, unpool
@@ -31,3 +34,21 @@ def build(model_config):
 
 
 __all__ = ["build", "DeconvNetAE", "max_pool_with_switches", "unpool"]
+
+
+def to_model_input(images_BxHxW: jax.Array) -> jax.Array:
+  """uint8 (or float in [0, 1]) grey images -> float32 (B, H, W, 1) in [0, 1]."""
+  x = jnp.asarray(images_BxHxW)
+  if x.dtype == jnp.uint8:
+    x = x.astype(jnp.float32) / 255.0
+  if x.ndim == 3:
+    x = x[..., None]
+  return x.astype(jnp.float32)
+
+
+def init_params(module, model_config, rng: jax.Array) -> dict:
+  """Fresh parameters of a module built by `build(model_config)` (under `jax.eval_shape`: their shapes)."""
+  h, w = _tuple2(model_config.input_size)
+  if model_config.name == "siamese":   # both branches and the head: a pair of images
+    return module.init(rng, jnp.zeros((2, h, w, 1), jnp.float32), method="initialize")["params"]
+  return module.init(rng, jnp.zeros((1, h, w, 1), jnp.float32))["params"]

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lcd_jax import models
+from lcd_jax.models import to_model_input
 from lcd_jax.data import mixture
 from lcd_jax.errors import LcdError
 from lcd_jax.io_utils import save_figure
@@ -17,16 +18,6 @@ from lcd_jax.io_utils import save_figure
 # The loss is a mean over equally weighted examples: with several devices the loop splits each batch
 # over them (`step.data_parallel_train_step`).
 EXAMPLE_MEAN_LOSS = True
-
-
-def to_model_input(images_BxHxW: jax.Array) -> jax.Array:
-  """uint8 (or float in [0, 1]) grey images -> float32 (B, H, W, 1) in [0, 1]."""
-  x = jnp.asarray(images_BxHxW)
-  if x.dtype == jnp.uint8:
-    x = x.astype(jnp.float32) / 255.0
-  if x.ndim == 3:
-    x = x[..., None]
-  return x.astype(jnp.float32)
 
 
 def training_images(config, split: str | None = None) -> np.ndarray:
@@ -43,8 +34,7 @@ def prepare(config):
 
 
 def init_params(module, rng, config):
-  h, w = (int(v) for v in config.model.input_size)
-  return module.init(rng, jnp.zeros((1, h, w, 1), jnp.float32))["params"]
+  return models.init_params(module, config.model, rng)
 
 
 def warm_start(params, config, workdir=None):

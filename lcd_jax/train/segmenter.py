@@ -20,7 +20,7 @@ from lcd_jax.data import images as image_io
 from lcd_jax.data.specs import load_dataset
 from lcd_jax.errors import require
 from lcd_jax.io_utils import save_figure
-from lcd_jax.train.autoencoder import to_model_input
+from lcd_jax.models import to_model_input
 
 CLASS_NAMES = ("sky", "floor", "wall", "dynamic")
 
@@ -57,8 +57,7 @@ def prepare(config):
 
 
 def init_params(module, rng, config):
-  h, w = (int(v) for v in config.model.input_size)
-  return module.init(rng, jnp.zeros((1, h, w, 1), jnp.float32))["params"]
+  return models.init_params(module, config.model, rng)
 
 
 def warm_start(params, config, workdir=None):

@@ -29,7 +29,7 @@ from lcd_jax.data.mixture import SEPARATOR
 from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
 from lcd_jax.errors import LcdError, require
 from lcd_jax.io_utils import atomic_write_json
-from lcd_jax.train.autoencoder import to_model_input
+from lcd_jax.models import to_model_input
 
 INITS = ("scratch", "autoencoder")
 PRETRAIN_SUBDIR = "pretrain"
@@ -87,9 +87,7 @@ def prepare(config):
 
 
 def init_params(module, rng, config):
-  h, w = _size(config)
-  x = jnp.zeros((2, h, w, 1), jnp.float32)
-  return module.init(rng, x, method="initialize")["params"]
+  return models.init_params(module, config.model, rng)
 
 
 # --------------------------------------------------------------------------- initialisation
