@@ -565,11 +565,14 @@ class LoopDetector:
       top = top[np.argsort(-seq[top], kind="stable")]
       check = self._p.geometric and self._geometry_usable(image)
       query_features = None
+      own = self._low.n + len(self._pending) if in_sequence else None   # the index this frame will get
       for j in top.tolist():
         s, ok = float(seq[j]), None
         if check and s + self._p.verify_weight >= self._p.threshold:
           if query_features is None:
             query_features = geometry.orb_features(image, self._geometry)
+            if own is not None:   # kept for when this frame is a later query's candidate
+              self._orb[own] = query_features
           inliers = geometry.verify_features(query_features, self._frame_features(j), self._geometry)
           s += self._p.verify_weight * geometry.inlier_score(inliers.inliers, self._geometry)
           ok = inliers.verified

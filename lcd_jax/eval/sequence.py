@@ -87,7 +87,6 @@ def online_sequence_row(history: list[np.ndarray], *, in_sequence: bool,
   if int(params.length) == 1 or n == 0:
     return np.array(newest, np.float32)
   steps, patterns, need = _trajectories(params, in_sequence=in_sequence, causal=True)
-  j = np.arange(n)
   best = np.full(n, -np.inf, np.float32)
   for offsets in patterns:
     total = np.zeros(n, np.float32)
@@ -96,10 +95,10 @@ def online_sequence_row(history: list[np.ndarray], *, in_sequence: bool,
       if -k >= len(history):
         continue
       row = history[len(history) - 1 + int(k)]
-      src = j + int(off)
-      ok = (src >= 0) & (src < len(row))
-      total[ok] += row[src[ok]]
-      count += ok
+      lo, hi = max(0, -int(off)), min(n, len(row) - int(off))   # j with 0 <= j + off < len(row)
+      if lo < hi:
+        total[lo:hi] += row[lo + off:hi + off]
+        count[lo:hi] += 1
     np.maximum(best, np.where(count >= need, total / np.maximum(count, 1), -np.inf), out=best)
   return best
 
