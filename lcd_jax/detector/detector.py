@@ -568,6 +568,8 @@ class LoopDetector:
       own = self._low.n + len(self._pending) if in_sequence else None   # the index this frame will get
       for j in top.tolist():
         s, ok = float(seq[j]), None
+        if s + self._p.verify_weight <= score:
+          break   # sorted by s: neither this candidate nor a later one can beat the best, verified or not
         if check and s + self._p.verify_weight >= self._p.threshold:
           if query_features is None:
             query_features = geometry.orb_features(image, self._geometry)
