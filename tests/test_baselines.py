@@ -70,11 +70,13 @@ def test_l1_distances_matches_numpy_and_pads_last_chunk():
 def test_patchnorm_sad_and_cosine():
   x = textures(6)
   ds = cross_dataset(x, x)
-  S = B.PatchNorm().similarity(ds)
+  S = B.PatchNorm(metric="sad").similarity(ds)
   pn = B.patch_normalise(x).reshape(6, -1)
   np.testing.assert_allclose(S, -np.abs(pn[:, None] - pn[None]).mean(-1), rtol=1e-4, atol=1e-5)
   assert np.all(S.argmax(1) == np.arange(6))
-  Sc = B.PatchNorm(metric="cosine").similarity(ds)
+  Sc = B.PatchNorm().similarity(ds)   # cosine by default: its strongest setting
+  unit = pn / np.linalg.norm(pn, axis=1, keepdims=True)
+  np.testing.assert_allclose(Sc, unit @ unit.T, rtol=1e-4, atol=1e-5)
   np.testing.assert_allclose(np.diag(Sc), 1.0, atol=1e-5)
   with pytest.raises(LcdError, match="metric"):
     B.PatchNorm(metric="l2")
@@ -289,8 +291,8 @@ def test_registry():
 # ---------------------------------------------------------------- Nordland A (shared data)
 
 # The issue author measured R@1 raw 0.114, patch-normalised 0.160, HOG 0.214, SeqSLAM 0.636.
-# Our defaults reproduce raw; patchnorm with cosine reproduces 0.160 (SeqSLAM's SAD, our
-# default, gives 0.086); HOG as specified (2x2 blocks, L2-Hys, == skimage) gives 0.271, and
+# Our defaults reproduce raw; patchnorm (cosine, the default) reproduces 0.160 (SeqSLAM's SAD
+# gives 0.086); HOG as specified (2x2 blocks, L2-Hys, == skimage) gives 0.271, and
 # skimage's default 3x3 blocks give 0.198 (near 0.214); SeqSLAM with length 10 gives 0.774,
 # with length 6 0.632. If a golden value below moves, a baseline changed: find out why
 # before updating it (and the README table).
@@ -303,8 +305,8 @@ def test_nordland_a_baselines_near_reference_numbers():
     return P.evaluate_similarity(S, ds)["r_at_1"]
 
   assert r1(B.RawPixels().similarity(ds)) == pytest.approx(0.114, abs=0.03)
-  assert r1(B.PatchNorm(metric="cosine").similarity(ds)) == pytest.approx(0.160, abs=0.03)
-  assert r1(B.PatchNorm().similarity(ds)) == pytest.approx(0.086, abs=0.02)
+  assert r1(B.PatchNorm().similarity(ds)) == pytest.approx(0.160, abs=0.03)
+  assert r1(B.PatchNorm(metric="sad").similarity(ds)) == pytest.approx(0.086, abs=0.02)
   assert r1(B.Hog().similarity(ds)) == pytest.approx(0.271, abs=0.02)
   assert r1(B.Hog(block=3).similarity(ds)) == pytest.approx(0.214, abs=0.03)
   seq = B.SeqSlam()

@@ -36,7 +36,7 @@ def test_loss_comparison_notebook_runs_tiny_sweep(tmp_path, monkeypatch):
   outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
   text = "".join(o.get("text", "") for o in outputs if o.get("output_type") == "stream")
   assert sys.executable in text, "the notebook must run in the venv's interpreter"
-  assert "3 finished points" in text and "failed: none" in text, text
+  assert "4 finished points" in text and "failed: none" in text, text   # 3 losses + the Mahalanobis distance
   assert any("image/png" in o.get("data", {}) for o in outputs), "the comparison plot is missing"
   for loss in ("contrastive", "triplet", "bce"):
     assert loss in text
