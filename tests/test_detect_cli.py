@@ -82,8 +82,11 @@ def test_detect_on_an_image_folder_and_errors(workdir, tmp_path, capsys):
   rc = main(["detect", "--workdir", str(tmp_path / "nope"), "--images", str(folder), "--out", out])
   err = capsys.readouterr().err
   assert rc == 2 and "config.json" in err and len(err.strip().splitlines()) == 1
-  rc = main(["detect", "--workdir", workdir, "--images", str(folder), "--out", out, "--mask", "wat"])
+  rc = main(["detect", "--workdir", workdir, "--images", str(folder), "--out", out, "--exclude", "6", "--mask", "wat"])
   assert rc == 2 and "--mask" in capsys.readouterr().err
+  rc = main(["detect", "--workdir", workdir, "--images", str(folder), "--out", out, "--exclude", "30"])
+  err = capsys.readouterr().err
+  assert rc == 2 and "not more than the exclusion window (30)" in err and len(err.strip().splitlines()) == 1
 
 
 def test_detect_default_pipeline_threshold_and_its_source(workdir, tmp_path, capsys):

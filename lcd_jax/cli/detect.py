@@ -125,6 +125,11 @@ def run(args) -> int:
 
   if not cross:
     config.exclude = _exclude(args, dataset, config)
+    require(not args.json_path or dataset.gt is not None or args.load_map,
+            f"{spec}: no ground truth, so --json has nothing to score; pass a dataset with ground truth")
+    require(args.load_map or len(dataset.frames) > config.exclude,
+            f"{spec}: {len(dataset.frames)} frames are not more than the exclusion window ({config.exclude}), so no "
+            "frame could match an earlier one; pass a longer sequence or a smaller --exclude")
   if args.load_map:
     det = LoopDetector.load(args.load_map, model, config_overrides=_cli_overrides(args) or None)
   else:
