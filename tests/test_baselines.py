@@ -42,10 +42,10 @@ def test_raw_is_zero_mean_cosine():
   assert S[0, 1] == pytest.approx(f @ g / np.linalg.norm(f) / np.linalg.norm(g), abs=1e-5)
 
 
-def test_patch_normalise():
+def test_block_patch_normalize():
   x = textures(2, 16, 24).astype(np.float32)
   x[1, :8, :8] = 42.0  # a flat patch
-  z = B.patch_normalise(x.astype(np.uint8))
+  z = B.block_patch_normalize(x.astype(np.uint8))
   assert z.shape == (2, 16, 24)
   for i in range(2):
     for r in range(0, 16, 8):
@@ -56,7 +56,7 @@ def test_patch_normalise():
         else:
           assert abs(p.mean()) < 1e-4 and p.std(ddof=1) == pytest.approx(1.0, abs=1e-4)
   # partial patches are cropped (SeqSLAM normalises whole patches only)
-  assert B.patch_normalise(np.zeros((1, 20, 30), np.uint8)).shape == (1, 16, 24)
+  assert B.block_patch_normalize(np.zeros((1, 20, 30), np.uint8)).shape == (1, 16, 24)
 
 
 def test_l1_distances_matches_numpy_and_pads_last_chunk():
@@ -71,7 +71,7 @@ def test_patchnorm_sad_and_cosine():
   x = textures(6)
   ds = cross_dataset(x, x)
   S = B.PatchNorm(metric="sad").similarity(ds)
-  pn = B.patch_normalise(x).reshape(6, -1)
+  pn = B.block_patch_normalize(x).reshape(6, -1)
   np.testing.assert_allclose(S, -np.abs(pn[:, None] - pn[None]).mean(-1), rtol=1e-4, atol=1e-5)
   assert np.all(S.argmax(1) == np.arange(6))
   Sc = B.PatchNorm().similarity(ds)   # cosine by default: its strongest setting

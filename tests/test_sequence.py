@@ -5,7 +5,7 @@ import pytest
 
 from lcd_jax.errors import LcdError
 from lcd_jax.eval.sequence import (SequenceParams, allowed_mask, online_sequence_row, sequence_similarity,
-                                   standardise_row, standardise_rows)
+                                   standardize_row, standardize_rows)
 
 
 def _revisit(n=120, start=70, base=10, length=40, slope=1, signal=1.5, seed=0):
@@ -54,7 +54,7 @@ def test_cross_traversal_window_is_centred():
   rng = np.random.default_rng(1)
   S = rng.standard_normal((30, 40)).astype(np.float32)
   out = sequence_similarity(S, in_sequence=False, params=SequenceParams(length=5, velocities=(1.0,)))
-  Z = standardise_rows(S, None)
+  Z = standardize_rows(S, None)
   m, n = S.shape
   for q in (0, 1, 15, 29):
     for d in (0, 3, 20, 39):
@@ -94,9 +94,9 @@ def test_length_one_is_the_standardised_matrix():
   for i in range(w + 2, 50):
     row = out[i, ok[i]]
     assert abs(row.mean()) < 1e-4 and abs(row.std() - 1.0) < 1e-4
-    np.testing.assert_allclose(row, standardise_row(S[i, ok[i]]), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(row, standardize_row(S[i, ok[i]]), rtol=1e-4, atol=1e-5)
   # a constant row carries no information: all zeros, not NaN
-  flat = standardise_row(np.full(7, 3.0))
+  flat = standardize_row(np.full(7, 3.0))
   np.testing.assert_array_equal(flat, np.zeros(7, np.float32))
 
 
@@ -139,7 +139,7 @@ def test_online_rows_equal_the_offline_matcher(length):
   offline = sequence_similarity(S, in_sequence=True, exclude=w, params=params)
   history = []
   for i in range(n):
-    history.append(standardise_row(S[i, :max(0, i - w + 1)]))
+    history.append(standardize_row(S[i, :max(0, i - w + 1)]))
     row = online_sequence_row(history, in_sequence=True, params=params)
     assert row.shape == (max(0, i - w + 1),)
     np.testing.assert_allclose(row, offline[i, :len(row)], rtol=1e-4, atol=1e-4)

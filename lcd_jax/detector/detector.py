@@ -554,7 +554,7 @@ class LoopDetector:
     else:
       row = np.zeros(0, np.float32)
     history = self._rows[in_sequence]
-    history.append(sequence.standardise_row(row))
+    history.append(sequence.standardize_row(row))
     del history[:-self._p.sequence]
     seq = sequence.online_sequence_row(history, in_sequence=in_sequence, params=self._sequence)
     match, score, verified = -1, -np.inf, None

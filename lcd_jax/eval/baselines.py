@@ -57,7 +57,7 @@ def fit_pixels(images: np.ndarray, max_pixels: int | None, multiple: int = 1) ->
   return images[:, :hc, :wc]
 
 
-def l2_normalise(x_NxF: np.ndarray) -> np.ndarray:
+def l2_normalize(x_NxF: np.ndarray) -> np.ndarray:
   n = np.linalg.norm(x_NxF, axis=1, keepdims=True)
   return x_NxF / np.where(n > 0, n, 1.0)  # an all-zero descriptor stays zero: similarity 0 with everything
 
@@ -163,7 +163,7 @@ class RawPixels(Baseline):
 
   def describe(self, images):
     x = fit_pixels(images, self.max_pixels).reshape(len(images), -1).astype(np.float32)
-    return l2_normalise(x - x.mean(axis=1, keepdims=True))
+    return l2_normalize(x - x.mean(axis=1, keepdims=True))
 
   def compare(self, dq, ddb):
     return dq @ ddb.T
@@ -171,7 +171,7 @@ class RawPixels(Baseline):
 
 # --------------------------------------------------------------------------- patch normalisation
 
-def patch_normalise(images: np.ndarray, patch: int = 8) -> np.ndarray:
+def block_patch_normalize(images: np.ndarray, patch: int = 8) -> np.ndarray:
   """SeqSLAM patch normalisation: each patch x patch block to zero mean, unit std (flat blocks -> 0).
 
   (N, H, W) -> (N, H', W') float32, H' and W' cropped to multiples of `patch`.
@@ -207,9 +207,9 @@ class PatchNorm(Baseline):
     require(self.metric in ("sad", "cosine"), f"patchnorm metric must be sad or cosine, got {self.metric!r}")
 
   def describe(self, images):
-    pn = patch_normalise(fit_pixels(images, self.max_pixels, self.patch), self.patch)
+    pn = block_patch_normalize(fit_pixels(images, self.max_pixels, self.patch), self.patch)
     pn = pn.reshape(len(pn), -1)
-    return l2_normalise(pn) if self.metric == "cosine" else pn
+    return l2_normalize(pn) if self.metric == "cosine" else pn
 
   def compare(self, dq, ddb):
     if self.metric == "cosine":
@@ -266,7 +266,7 @@ class Hog(Baseline):
   name: str = "hog"
 
   def describe(self, images):
-    return l2_normalise(hog(fit_pixels(images, self.max_pixels), self.orientations, self.cell, self.block))
+    return l2_normalize(hog(fit_pixels(images, self.max_pixels), self.orientations, self.cell, self.block))
 
   def compare(self, dq, ddb):
     return dq @ ddb.T

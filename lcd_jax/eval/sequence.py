@@ -45,7 +45,7 @@ def allowed_mask(m: int, n: int, exclude: int | None) -> np.ndarray | None:
   return np.arange(n)[None, :] <= (np.arange(m)[:, None] - int(exclude))
 
 
-def standardise_rows(S_MxN: np.ndarray, allowed_MxN: np.ndarray | None) -> np.ndarray:
+def standardize_rows(S_MxN: np.ndarray, allowed_MxN: np.ndarray | None) -> np.ndarray:
   """(S - row mean) / row std over each row's allowed, finite entries; the others NaN."""
   S = np.array(S_MxN, np.float32)
   S[~np.isfinite(S)] = np.nan   # a method's "no score" (-inf) is missing, like an excluded entry
@@ -67,8 +67,8 @@ def _trajectories(params: SequenceParams, *, in_sequence: bool, causal: bool):
   return steps, patterns, max(1, int(np.ceil(float(params.min_fraction) * L)))
 
 
-def standardise_row(s_N: np.ndarray) -> np.ndarray:
-  """One query's row, standardised as `standardise_rows` does (all entries allowed)."""
+def standardize_row(s_N: np.ndarray) -> np.ndarray:
+  """One query's row, standardised as `standardize_rows` does (all entries allowed)."""
   s = np.asarray(s_N, np.float32)
   if len(s) == 0:
     return s
@@ -130,7 +130,7 @@ def sequence_similarity(S_MxN: np.ndarray, *, in_sequence: bool, exclude: int | 
     require(m > exclude, f"sequence of {m} frames is not longer than the exclusion window ({exclude}): "
                          "no query can match anything; use a longer sequence or a smaller --exclude")
   allowed = allowed_mask(m, n, exclude if in_sequence else None)
-  Z = standardise_rows(S_MxN, allowed)
+  Z = standardize_rows(S_MxN, allowed)
   if L == 1:
     out = np.nan_to_num(Z, nan=-np.inf)
     return out
