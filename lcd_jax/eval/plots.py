@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import warnings
 
 import matplotlib
 
@@ -12,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from lcd_jax.data.dataset import IN_SEQUENCE  # noqa: E402
+from lcd_jax.eval.sequence import standardize_rows  # noqa: E402
 
 
 def pr_curves(report):
@@ -39,15 +39,6 @@ def _pool_gt(gt: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
   return gt[:m, :n].reshape(m // f, f, n // f, f).any(axis=(1, 3)).astype(np.float32)
 
 
-def _standardise_rows(S: np.ndarray) -> np.ndarray:
-  """(S - row mean) / row std: each query's best matches stand out, as the argmax sees them."""
-  x = np.where(np.isfinite(S), S, np.nan).astype(np.float64)
-  with np.errstate(all="ignore"), warnings.catch_warnings():
-    warnings.simplefilter("ignore", RuntimeWarning)  # rows with no allowed entry (all NaN)
-    z = (x - np.nanmean(x, axis=1, keepdims=True)) / np.nanstd(x, axis=1, keepdims=True)
-  return np.where(np.isfinite(z), z, np.nan)
-
-
 def similarity_matrices(report, dataset):
   """Ground truth, then each method's similarity matrix (rows: queries, columns: database).
 
@@ -64,7 +55,7 @@ def similarity_matrices(report, dataset):
     if S is None:
       ax.imshow(_pool_gt(gt, first_shape), cmap="gray_r", interpolation="nearest", aspect="auto", extent=extent)
     else:
-      ax.imshow(_standardise_rows(S), cmap="viridis", vmin=-1.0, vmax=3.0,
+      ax.imshow(standardize_rows(S, None), cmap="viridis", vmin=-1.0, vmax=3.0,
                 interpolation="nearest", aspect="auto", extent=extent)
       m = report.metrics[name]
       name = f"{name}  R@1 {m['r_at_1']:.3f}  (row z-score)"
