@@ -9,10 +9,9 @@ temporal consistency, geometric verification, dynamic-object masking, map save /
 """
 
 from lcd_jax.detector.config import default_config
-from lcd_jax.detector.detector import Detection, Lookup, LoopDetector
+from lcd_jax.detector.detector import Detection, Lookup, LoopDetector, load_map, save_map
 from lcd_jax.detector.evaluate import evaluate_result, process_sequence, run_sequence, single_stage
 from lcd_jax.detector.latency import measure_latency
-from lcd_jax.detector.mapstore import load_map, save_map
 
 __all__ = ["LoopDetector", "Detection", "Lookup", "default_config", "run_sequence", "process_sequence",
            "evaluate_result", "single_stage", "measure_latency", "save_map", "load_map"]

@@ -61,7 +61,7 @@ import numpy as np
 
 from lcd_jax import geometry
 from lcd_jax.detector.encoder import FeatureEncoder
-from lcd_jax.detector import masking
+from lcd_jax.detector import mapstore, masking
 from lcd_jax.eval import sequence
 from lcd_jax.errors import require
 from lcd_jax.index import to_host
@@ -605,16 +605,118 @@ class LoopDetector:
     return geometry.verify_features(geometry.orb_features(image, self._geometry), self._frame_features(match),
                                     self._geometry).verified
 
-  # ------------------------------------------------------------------ persistence (mapstore.py)
+  # ------------------------------------------------------------------ persistence (mapstore.py: the file)
+
+  def state(self) -> tuple[dict, dict]:
+    """Everything a resumed stream needs: (JSON-able header, numpy arrays)."""
+    self._flush()   # the last add()'s frame, if not yet stored
+    header = {
+        "config": self.config.to_dict(), "fingerprint": self.encoder.fingerprint(),
+        "input_size": list(self.encoder.input_size), "dims": list(self.encoder.dims),
+        "n_frames": self._low.n, "n_keyframes": self.n_keyframes, "n_pending": len(self._pending),
+        "ref_pending": bool(self._ref_pending), "streak": int(self._streak), "n_queries": int(self._n_queries),
+        "last_query": None if self._last_query is None else [int(v) for v in self._last_query],
+    }
+    arrays = {"low": self._low.view, "t": self._t.view, "keyframes": self._kf.view,
+              "ref": np.zeros(0, np.float32) if self._ref is None else self._ref}
+    high = self._high_index.state()
+    arrays["high"] = high["vectors"]
+    if "scales" in high:
+      arrays["high_scales"] = high["scales"]
+    if self._mu is not None:
+      arrays["mu_low"], arrays["mu_high"] = self._mu
+    if self._pending:   # warm-up frames not yet in the map (raw features)
+      arrays["pending_low"] = np.stack([p[0] for p in self._pending])
+      arrays["pending_high"] = np.stack([p[1] for p in self._pending])
+      arrays["pending_t"] = np.array([p[2] for p in self._pending], np.int64)
+      arrays["pending_keyframe"] = np.array([-1 if p[4] is None else int(p[4]) for p in self._pending], np.int8)
+      if self._pending[0][3] is not None:
+        arrays["pending_images"] = np.stack([p[3] for p in self._pending])
+    if self._images and all(im is not None for im in self._images):
+      arrays["images"] = np.stack(self._images)
+    for key, history in (("rows_sequence", self._rows[True]), ("rows_queries", self._rows[False])):
+      if history:   # mode = sequence: the last queries' rows, so a resumed stream scores as an unbroken one
+        arrays[key] = np.concatenate(history).astype(np.float32)
+        arrays[key + "_lengths"] = np.array([len(r) for r in history], np.int64)
+    prev = self.masker.state() if hasattr(self.masker, "state") else None   # stateless maskers have none
+    if prev is not None:
+      arrays["motion_prev"] = prev
+    return header, arrays
+
+  def _restore(self, header: dict, arrays: dict, path: str) -> None:
+    """Fills this fresh detector with a saved `state()`."""
+    n, k = int(header["n_frames"]), int(header["n_keyframes"])
+    low, t, kf, high = arrays["low"], arrays["t"], arrays["keyframes"], arrays["high"]
+    require(low.shape[0] == n and t.shape == (n,) and kf.shape == (k,) and high.shape[0] == k,
+            f"{path}: the map's arrays disagree with its header (corrupt file); rebuild the map")
+    self._low.extend(low)
+    self._t.extend(t)
+    self._kf.extend(kf)
+    if k:
+      _restore_high(self._high_index, high, arrays.get("high_scales"), path)
+    if self._low_index is not None and n:
+      self._low_index.add(low)
+    for key, in_sequence in (("rows_sequence", True), ("rows_queries", False)):
+      if key in arrays:
+        ends = np.cumsum(arrays[key + "_lengths"])
+        self._rows[in_sequence] = [np.asarray(r, np.float32) for r in np.split(arrays[key], ends[:-1])]
+    if self.config.geometric.enabled:   # a map saved without frames resumes with its loops unverified
+      self._images = list(arrays["images"]) if "images" in arrays else [None] * n
+    if "mu_low" in arrays:
+      self.set_center(arrays["mu_low"], arrays["mu_high"])
+    for i in range(int(header.get("n_pending", 0))):
+      keyframe = int(arrays["pending_keyframe"][i])
+      self._pending.append((arrays["pending_low"][i], arrays["pending_high"][i], int(arrays["pending_t"][i]),
+                            arrays["pending_images"][i] if "pending_images" in arrays else None,
+                            None if keyframe < 0 else bool(keyframe)))
+    self._ref = arrays["ref"] if arrays["ref"].size else None
+    self._ref_pending = bool(header["ref_pending"])
+    self._streak = int(header["streak"])
+    self._n_queries = int(header["n_queries"])
+    self._last_query = None if header["last_query"] is None else tuple(header["last_query"])
+    if "motion_prev" in arrays and hasattr(self.masker, "restore"):
+      self.masker.restore(arrays["motion_prev"])
 
   def save(self, path: str) -> None:
     """Writes the whole map atomically (a crash keeps the previous file)."""
-    self._flush()
-    from lcd_jax.detector.mapstore import save_map
-    save_map(self, path)
+    mapstore.write_map(path, *self.state())
 
   @classmethod
   def load(cls, path: str, model, *, masker=None, config_overrides: dict | None = None) -> "LoopDetector":
-    """A detector that resumes the map saved at `path` (with the model that built it)."""
-    from lcd_jax.detector.mapstore import load_map
-    return load_map(path, model, masker=masker, config_overrides=config_overrides)
+    """A detector that resumes the map saved at `path`; `model` must be the one that built it.
+
+    config_overrides: e.g. {"alpha": 0.85} to change thresholds on resume."""
+    from lcd_jax.config_utils import apply_overrides
+    header, arrays = mapstore.read_map(path)
+    config = ml_collections.ConfigDict(header["config"])
+    if config_overrides:
+      config = apply_overrides(config, config_overrides)
+    encoder = model if isinstance(model, FeatureEncoder) else FeatureEncoder(model)
+    require(list(encoder.input_size) == header["input_size"] and list(encoder.dims) == header["dims"],
+            f"{path}: the map was built by a model with input {header['input_size']} and features "
+            f"{header['dims']}, not {list(encoder.input_size)} / {list(encoder.dims)}; pass the workdir that built it")
+    require(encoder.fingerprint() == header["fingerprint"],
+            f"{path}: the map was built by a different model (parameters differ); pass the workdir that built it")
+    det = cls(config, encoder, masker=masker)
+    det._restore(header, arrays, path)
+    return det
+
+
+def save_map(detector: LoopDetector, path: str) -> None:
+  detector.save(path)
+
+
+def load_map(path: str, model, *, masker=None, config_overrides: dict | None = None) -> LoopDetector:
+  return LoopDetector.load(path, model, masker=masker, config_overrides=config_overrides)
+
+
+def _restore_high(index, high: np.ndarray, scales, path: str) -> None:
+  """Data(H) back into the detector's index: bit for bit when the index stores the saved dtype,
+  else (a backend or dtype override on resume) from the dequantised float32 rows."""
+  from lcd_jax.index import ExactIndex, dequantize
+  require(high.dtype != np.int8 or (scales is not None and scales.shape == (len(high),)),
+          f"{path}: the map's int8 Data(H) has no per-row scales (corrupt file); rebuild the map")
+  if isinstance(index, ExactIndex) and high.dtype == np.dtype(index.dtype):
+    index.add_stored(high, scales)
+  else:
+    index.add(dequantize(high, scales))

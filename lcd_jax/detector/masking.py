@@ -81,6 +81,13 @@ class MotionMasker:
   def reset(self) -> None:
     self._prev = None
 
+  def state(self) -> np.ndarray | None:
+    """The previous frame (the masker's whole state), for a saved map."""
+    return self._prev
+
+  def restore(self, prev: np.ndarray) -> None:
+    self._prev = np.asarray(prev)
+
   def __call__(self, image_HxW: np.ndarray) -> np.ndarray:
     h, w = image_HxW.shape
     cur = image_HxW if self.scale == 1.0 else cv2.resize(
