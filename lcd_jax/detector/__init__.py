@@ -1,5 +1,6 @@
-"""The online two-tier loop detector (seed 001): key frames, Data(H) / Data(L),
-temporal consistency, geometric verification, dynamic-object masking, map save / load.
+"""The online loop detector: sequence-matched, geometrically verified search (default), seed
+001's two-tier pipeline (key frames, Data(H) / Data(L), temporal consistency), dynamic-object
+masking, a calibrated threshold (calibration.make_detector), map save / load.
 
     import lcd_jax
     det = lcd_jax.LoopDetector(None, lcd_jax.load("runs/ae"))   # defaults: configs/detector.py
