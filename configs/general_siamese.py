@@ -39,6 +39,7 @@ def real_parts(shared: str) -> str:
 
 
 def get_config() -> ml_collections.ConfigDict:
+  """configs/siamese.py with these changes (everything not set here is its default)."""
   c = load_module(os.path.join(os.path.dirname(os.path.abspath(__file__)), "siamese.py")).get_config()
   c.data = WORLDS
   c.model.input_size = (64, 128)
@@ -46,30 +47,18 @@ def get_config() -> ml_collections.ConfigDict:
   c.model.lca_dim = 16
   c.model.head = "embedding"
   c.model.embed_dim = 256
-  c.model.distance = "euclidean"
-  c.model.pixel_weight = 0.0
-  c.model.hog_weight = 0.4                  # squared distance 0.6 net + 0.4 HOG
+  c.model.hog_weight = 0.4                  # squared distance 0.6 net + 0.4 HOG (no pixel part)
   c.model.whiten = "pairs"
-  c.model.whiten_shrink = 1.0
   c.loss = "triplet"
   c.mining = "semi_hard"
   c.margin = 0.3
-  c.pairs.neg_gap = 10
-  c.pairs.per_group = 2
-  c.init = "scratch"
-  c.augment.enabled = True
   c.augment.brightness = 0.3
   c.augment.contrast = 0.3
   c.augment.gamma = 0.3
   c.augment.blur = 0.5
   c.augment.shift = 2
-  c.optimizer = "adamw"
   c.weight_decay = 0.05
-  c.learning_rate = 1e-3
   c.batch_size = 64
   c.num_steps = 600
-  c.warmup_steps = 50
-  c.eval.neg_gap = 10
-  c.log_every = 50
   c.checkpoint_every = 200
   return c
