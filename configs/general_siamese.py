@@ -1,17 +1,19 @@
 """The general place descriptor: one Siamese embedding trained on many kinds of place, fused
-with HOG and high-passed pixels, each part whitened on the training pairs.
+with HOG, each part whitened on the training pairs.
 
-lcd train --config configs/general_siamese.py --workdir runs/general \\
-    [--config.data="synthetic:frames=1200,seed=1;...;vprbench:$LCD_SHARED/datasets/sped607,split=train"]
+lcd train --config configs/general_siamese.py --workdir runs/general          # worlds 1-3 (the demo)
+lcd train --config configs/general_siamese.py --workdir runs/general_real --config.num_steps=800 \
+    "--config.data=$WORLDS;nordland:$S/nordland64/nordland64_A.npz;vprbench:$S/sped607,size=74x99"
+    # WORLDS as below, S=../shared/datasets: also Nordland A's and SPED's first four fifths
 lcd eval --workdir runs/general --dataset SPEC --seq 10 --verify 5
 
 Places it must recognise are places it has never seen (other buildings, seasons, day and
 night), so it learns from several procedural worlds (seeds 1-3; the demo tests on seed 0)
-and, where ../shared is present, from Nordland A's training frames and SPED's first
-four fifths (`with_real_data`). Every image is resized to 64 x 128, a middle ground
-between the world's 96 x 336 and SPED's ~74 x 99 (HOG there: world 1 R@1 0.488 vs 0.529 at
-96 x 336; SPED's first fifths 0.506 vs 0.494 at 64 x 96), whose HOG (3,780 values) is small
-enough to whiten; the high-passed pixels (8,192) are not, so the fusion is net + HOG. Recipe as the Nordland one (configs/nordland_siamese.py):
+and, where ../shared is present, from real cross-condition pairs. Every image is resized to
+64 x 128, a middle ground between the world's 96 x 336 and SPED's ~74 x 99 (HOG there:
+world 1 R@1 0.488 vs 0.529 at 96 x 336; SPED's first fifths 0.506 vs 0.494 at 64 x 96),
+whose HOG (3,780 values) is small enough to whiten; the high-passed pixels (8,192) are not,
+so the fusion is net + HOG. Recipe as the Nordland one (configs/nordland_siamese.py):
 semi-hard triplets from scratch, weight decay, the fused and whitened descriptor;
 photometric jitter (brightness, contrast, gamma, blur) and 2-pixel shifts, since the
 cameras it will meet differ from these.
@@ -24,18 +26,6 @@ import ml_collections
 from lcd_jax.config_utils import load_module
 
 WORLDS = "synthetic:frames=2000,seed=1;synthetic:frames=2000,seed=2;synthetic:frames=2000,seed=3"   # val fifths have loops
-
-
-def real_parts(shared: str) -> str:
-  """The real training data of ../shared (Nordland A, SPED) as `;`-joined specs, where present."""
-  out = []
-  nordland = os.path.join(shared, "datasets", "nordland64", "nordland64_A.npz")
-  sped = os.path.join(shared, "datasets", "sped607")
-  if os.path.exists(nordland):
-    out.append(f"nordland:{nordland}")
-  if os.path.isdir(sped):
-    out.append(f"vprbench:{sped},size=74x99")
-  return ";".join(out)
 
 
 def get_config() -> ml_collections.ConfigDict:
