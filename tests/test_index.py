@@ -4,7 +4,8 @@ persistence, compile counts and bad input."""
 import numpy as np
 import pytest
 
-from lcd_jax import index as index_mod
+from lcd_jax.index import exact as index_exact
+from lcd_jax.index import hamming as index_hamming
 from lcd_jax.errors import LcdError
 from lcd_jax.index import ExactIndex, FaissIndex, index_from_state, make_index
 
@@ -171,7 +172,7 @@ def test_compiles_once_per_k_and_query_bucket_not_per_size():
   idx.add(_unit(128))
   q = _unit(3, seed=11)
   idx.search(q, 2)                                    # two chunks: the first-chunk and the merging call
-  fn = index_mod._chunk_fn(2, None, False)
+  fn = index_exact._chunk_fn(2, None, False)
   size = fn._cache_size()
   for n in (64, 200, 64):                             # grow by full chunks: same chunk shape
     idx.add(_unit(n, seed=n))
@@ -235,7 +236,7 @@ def test_two_step_group_selection_equals_one_top_k_ties_included():
   gmin[0, :] = 999                                              # all masked (the far value)
   gmin[1, 100:] = 999                                           # fewer eligible than blocks
   for probe in (1, 7, 16):
-    got = np.asarray(jax.jit(lambda d: index_mod._nearest_groups(d, probe))(jnp.asarray(gmin)))
+    got = np.asarray(jax.jit(lambda d: index_hamming._nearest_groups(d, probe))(jnp.asarray(gmin)))
     want = np.asarray(jax.lax.top_k(-jnp.asarray(gmin, jnp.float32), probe)[1])
     np.testing.assert_array_equal(np.sort(got, axis=1), np.sort(want, axis=1))
 
@@ -330,7 +331,7 @@ def test_bit_parallel_popcount_sum():
   for n_words in (1, 2, 3, 8, 33):
     w = rng.integers(0, 2 ** 32, (n_words, 5, 7), dtype=np.uint32)
     w[:, 0] = 0xFFFFFFFF                                        # every bit set: the largest sums
-    got = index_mod._popcount_sum([jnp.asarray(a) for a in w])
+    got = index_hamming._popcount_sum([jnp.asarray(a) for a in w])
     want = np.unpackbits(w.view(np.uint8).reshape(n_words, 5, 7, 4), axis=3).sum(axis=(0, 3))
     np.testing.assert_array_equal(np.asarray(got), want)
     assert got.dtype == jnp.int32
@@ -338,7 +339,7 @@ def test_bit_parallel_popcount_sum():
 
 
 def test_query_sign_codes_in_xla_equal_numpy():
-  from lcd_jax.index import _sign_codes_device, sign_codes, sign_projection
+  from lcd_jax.index.hamming import _sign_codes_device, sign_codes, sign_projection
   proj = sign_projection(D, 96, seed=3)
   z = _unit(300, seed=31)
   np.testing.assert_array_equal(np.asarray(_sign_codes_device(z, proj)), sign_codes(z, proj))

@@ -140,7 +140,7 @@ def test_sharded_search_on_4_devices():
     assert len(r["shard_rows"]) == 4 and len(set(r["shard_rows"])) == 1, r   # rows split evenly
     assert r["same_as_1_device"] and r["score_diff"] < 1e-5, r
   assert out["float32"]["exact_ids_brute"]
-  assert out["int8"]["top1_brute"] >= 0.75   # int8 scores are approximate (see lcd_jax/index.py)
+  assert out["int8"]["top1_brute"] >= 0.75   # int8 scores are approximate (see lcd_jax/index/__init__.py)
 
 
 def _free_port() -> int:

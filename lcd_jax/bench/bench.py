@@ -264,7 +264,7 @@ def search(ctx: Context) -> dict:
                  ("exact-int8", lambda: index_mod.ExactIndex(SEARCH_DIM, dtype="int8"))]
   backends.append(("hamming", lambda: index_mod.HammingIndex(SEARCH_DIM)))
   try:
-    index_mod._import_faiss()
+    index_mod.import_faiss()
     backends.append(("faiss", lambda: index_mod.FaissIndex(SEARCH_DIM)))
   except Exception as e:  # LcdError when faiss-cpu is missing
     ctx.log(f"  search: FAISS skipped ({e})")

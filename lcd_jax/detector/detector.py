@@ -515,7 +515,7 @@ class LoopDetector:
         if found is not None:
           idx, n_ranges = found
           # numpy's own loop, not BLAS: OpenBLAS threads keep spinning after a call and slow
-          # the next frame's XLA encoding (see index._sign_codes_device).
+          # the next frame's XLA encoding (see index.hamming._sign_codes_device).
           s = np.einsum("nd,d->n", self._low.view[idx], low)
           b = int(np.argmax(s))
           match, score = int(idx[b]), float(s[b])
