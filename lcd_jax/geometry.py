@@ -12,9 +12,12 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
+
+from tqdm import tqdm
 
 from lcd_jax.errors import require
 
@@ -127,8 +130,6 @@ def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *
   queries are checked on `workers` threads (default: one per core). Returns (candidates_M
   with -1 for none, scores_M, inliers_M of the chosen candidate).
   """
-  from concurrent.futures import ThreadPoolExecutor
-  from tqdm import tqdm
   S_MxN = np.asarray(S_MxN)
   m = len(S_MxN)
   require(int(k) >= 1, f"verify k={k}: re-rank at least one candidate")

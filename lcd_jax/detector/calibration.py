@@ -11,6 +11,7 @@ threshold of their own ("unverified" beside "verified"). Both are stored in
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 
@@ -78,7 +79,6 @@ def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool =
 def threshold_for(workdir: str, model, config, image_size, *, progress: bool = True) -> tuple[float, str]:
   """(threshold for frames of `image_size`, where it came from): `<workdir>/detector_calibration.json`
   when it holds for `config`'s settings, else fitted now and written there (atomically)."""
-  import json
   path = os.path.join(workdir, FILE)
   saved = None
   if os.path.exists(path):

@@ -64,7 +64,7 @@ from lcd_jax.detector.encoder import FeatureEncoder
 from lcd_jax.detector import mapstore, masking
 from lcd_jax.eval import sequence
 from lcd_jax.errors import require
-from lcd_jax.index import to_host
+from lcd_jax.index import DTYPES, ExactIndex, dequantize, make_index, to_host
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,7 +158,6 @@ def _check_config(c) -> None:
   require(c.keyframe_feature in ("low", "high"), f"detector keyframe_feature={c.keyframe_feature!r}: use low or high")
   require(c.data_h in ("high", "low"), f"detector data_h={c.data_h!r}: use high (seed 001) or low")
   require(c.center in ("mean", "none"), f"detector center={c.center!r}: use mean or none")
-  from lcd_jax.index import DTYPES
   require(c.data_h_dtype in DTYPES, f"detector data_h_dtype={c.data_h_dtype!r}: use one of {', '.join(DTYPES)}")
   require(int(c.center_frames) >= 1, f"detector center_frames={c.center_frames}: use at least 1 frame")
   require(c.fill in masking.FILLS, f"detector fill={c.fill!r}: use one of {', '.join(masking.FILLS)}")
@@ -236,7 +235,6 @@ class LoopDetector:
 
   def reset(self) -> None:
     """Empties the map (a new run)."""
-    from lcd_jax.index import make_index
     d_low, d_high = self.encoder.dims
     self._low = _Buffer(d_low)                       # Data(L): every frame
     self._t = _Buffer(0, np.int64)                   # frame id of every frame
@@ -713,7 +711,6 @@ def load_map(path: str, model, *, masker=None, config_overrides: dict | None = N
 def _restore_high(index, high: np.ndarray, scales, path: str) -> None:
   """Data(H) back into the detector's index: bit for bit when the index stores the saved dtype,
   else (a backend or dtype override on resume) from the dequantised float32 rows."""
-  from lcd_jax.index import ExactIndex, dequantize
   require(high.dtype != np.int8 or (scales is not None and scales.shape == (len(high),)),
           f"{path}: the map's int8 Data(H) has no per-row scales (corrupt file); rebuild the map")
   if isinstance(index, ExactIndex) and high.dtype == np.dtype(index.dtype):

@@ -132,6 +132,7 @@ def l1_distances(a_MxP: np.ndarray, b_NxP: np.ndarray, chunk: int = 256) -> np.n
 class Baseline:
   """describe + compare; `similarity` and `query_timer` derive from them."""
   name = "baseline"
+  sequential = False   # True for a sequence matcher itself (`lcd eval --seq` is not applied on top)
 
   def describe(self, images: np.ndarray) -> np.ndarray:
     raise NotImplementedError
@@ -329,7 +330,7 @@ class SeqSlam(Baseline):
   ratio_window: int = 10
   partial: bool = False
   name: str = "seqslam"
-  sequential = True   # a sequence matcher itself: `lcd eval --seq` is not applied on top
+  sequential = True
   def __post_init__(self):
     require(self.score in ("cost", "ratio"), f"seqslam score must be cost or ratio, got {self.score!r}")
     require(self.length >= 1, f"seqslam length must be >= 1, got {self.length}")

@@ -15,10 +15,11 @@ from typing import Callable
 
 import numpy as np
 
+from lcd_jax import geometry
 from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
 from lcd_jax.errors import require
 from lcd_jax.eval import baselines as baselines_lib
-from lcd_jax.eval import protocol
+from lcd_jax.eval import protocol, sequence
 
 DEFAULT_TIMING_QUERIES = 200
 PLOT_MAX_SIDE = 800  # similarity matrices are kept for plots at most this many pixels a side
@@ -36,7 +37,7 @@ class Method:
 
 def baseline_method(name: str, **kwargs) -> Method:
   b = baselines_lib.make_baseline(name, **kwargs)
-  return Method(name, b.similarity, b.query_timer, sequential=getattr(b, "sequential", False))
+  return Method(name, b.similarity, b.query_timer, sequential=b.sequential)
 
 
 def model_method(model, name: str = "model", batch_size: int = 256) -> Method:
@@ -130,8 +131,6 @@ def staged_result(S_MxN: np.ndarray, dataset: Dataset, stages: Stages, *, exclud
   """PROTOCOL.md metrics of S after `stages` (sequence matching, then geometric re-ranking).
 
   Returns (metrics, the staged similarity, why verification was skipped or None)."""
-  from lcd_jax import geometry
-  from lcd_jax.eval import sequence
   in_seq = dataset.protocol == IN_SEQUENCE
   w = protocol.effective_exclude(dataset, exclude) if in_seq else None
   Z = sequence.sequence_similarity(S_MxN, in_sequence=in_seq, exclude=w,

@@ -132,8 +132,7 @@ def sequence_similarity(S_MxN: np.ndarray, *, in_sequence: bool, exclude: int | 
   allowed = allowed_mask(m, n, exclude if in_sequence else None)
   Z = standardize_rows(S_MxN, allowed)
   if L == 1:
-    out = np.nan_to_num(Z, nan=-np.inf)
-    return out
+    return np.nan_to_num(Z, nan=-np.inf)
   steps, patterns, need = _trajectories(params, in_sequence=in_sequence, causal=in_sequence)
   best = np.full((m, n), -np.inf, np.float32)
   for offsets in patterns:

@@ -25,7 +25,6 @@ from lcd_jax import losses, models
 from lcd_jax.data import images as image_io
 from lcd_jax.data import mixture
 from lcd_jax.data import pairs as pair_data
-from lcd_jax.data.mixture import SEPARATOR
 from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
 from lcd_jax.errors import LcdError, require
 from lcd_jax.io_utils import atomic_write_json
@@ -321,7 +320,7 @@ def _mean_metrics(runs: list[dict]) -> dict:
     return runs[0]
   mean = lambda key: {k: float(np.mean([r[key][k] for r in runs])) for k in runs[0][key]
                       if all(k in r[key] for r in runs)}
-  return {"dataset": SEPARATOR.join(r["dataset"] for r in runs), "protocol_name": "mean of parts",
+  return {"dataset": mixture.SEPARATOR.join(r["dataset"] for r in runs), "protocol_name": "mean of parts",
           "protocol": mean("protocol"), "pairs": mean("pairs"), "threshold_rule": runs[0]["threshold_rule"],
           "parts": runs}
 
