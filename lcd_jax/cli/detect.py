@@ -1,4 +1,5 @@
 """lcd detect --workdir DIR (--dataset SPEC | --images FOLDER) --out loops.csv [--json METRICS]
+           [--calib CAMERA.yaml] [--warp X1:Y1:X2:Y2:X3:Y3:X4:Y4]
            [--alpha A --beta B --gamma G] [--mask none|segmenter:DIR|motion] [--save-map FILE] [--load-map FILE]
            [--sweep configs/detector_sweep.py]
 
@@ -29,6 +30,12 @@ def add_arguments(p):
   src = p.add_mutually_exclusive_group(required=True)
   src.add_argument("--dataset", help="a dataset spec, e.g. synthetic:frames=2000,seed=1 or nordland:PATH,split=val")
   src.add_argument("--images", help="a folder of frames (natural sort order), no ground truth")
+  p.add_argument("--calib", metavar="FILE",
+                 help="undistort every frame with this camera calibration (OpenCV YAML or JSON: camera_matrix, "
+                      "distortion_coefficients, model pinhole|fisheye); the spec option calib=FILE")
+  p.add_argument("--warp", metavar="X1:Y1:X2:Y2:X3:Y3:X4:Y4",
+                 help="four-point transform of this quadrilateral (pixels of the undistorted frame) to a "
+                      "rectangle; the spec option warp=")
   p.add_argument("--out", help="CSV of reported loops (query,match,score,verified); with --sweep: markdown tables")
   p.add_argument("--json", dest="json_path", help="write PROTOCOL.md metrics here (needs ground truth)")
   p.add_argument("--config", help="detector config file with get_config() (default: configs/detector.py defaults)")
@@ -85,6 +92,11 @@ def _cli_overrides(args) -> dict:
   return out
 
 
+def _camera_options(args) -> dict:
+  """--calib / --warp as the spec options calib= / warp= (they override the spec's own)."""
+  return {k: v for k, v in (("calib", args.calib), ("warp", args.warp)) if v is not None}
+
+
 def _exclude(args, dataset, config) -> int:
   if args.exclude is not None:
     require(args.exclude >= 1, f"--exclude {args.exclude}: the exclusion window must be >= 1 frame")
@@ -105,15 +117,18 @@ def _write_csv(path: str, rows) -> None:
 def run(args) -> int:
   from lcd_jax.api import load
   from lcd_jax.data.dataset import CROSS_TRAVERSAL
+  from lcd_jax.data.preprocess import CameraCorrection
   from lcd_jax.data.specs import load_dataset
   from lcd_jax.detector.detector import LoopDetector
   from lcd_jax.io_utils import atomic_write_json
 
   require(args.out or args.sweep or args.json_path or args.save_map,
           "nothing to write: pass --out loops.csv (and/or --json, --save-map, --sweep)")
+  camera = _camera_options(args)
+  CameraCorrection.from_options(**camera)  # a bad --calib / --warp fails before the model loads
   model = load(args.workdir)
   spec = args.dataset if args.dataset else f"folder:{args.images}"
-  dataset = load_dataset(spec)
+  dataset = load_dataset(spec, **camera)
   cross = dataset.protocol == CROSS_TRAVERSAL
   config = _config(args)
   progress = not args.no_progress

@@ -16,6 +16,7 @@ import dataclasses
 import functools
 import json
 import os
+import re
 from typing import Callable, Sequence
 
 import cv2
@@ -23,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lcd_jax.data import images as image_io
 from lcd_jax.errors import LcdError, require
 
 Op = Callable[[np.ndarray, "np.random.Generator | None"], np.ndarray]
@@ -37,6 +39,7 @@ class Calibration:
   model="pinhole": dist = OpenCV (k1, k2, p1, p2[, k3[, k4, k5, k6]]).
   model="fisheye": dist = Kannala-Brandt (k1, k2, k3, k4), `cv2.fisheye`; all zero is the
   equidistant lens (r = f * theta), so even then undistortion changes the image.
+  image_size: (H, W) the intrinsics were calibrated at, when the file says so.
   """
   fx: float
   fy: float
@@ -44,6 +47,7 @@ class Calibration:
   cy: float
   dist: tuple[float, ...] = ()
   model: str = "pinhole"
+  image_size: tuple[int, int] | None = None
 
   def __post_init__(self):
     require(self.model in ("pinhole", "fisheye"), f"calibration model {self.model!r}: use pinhole or fisheye")
@@ -53,6 +57,8 @@ class Calibration:
       require(n in (0, 4), f"fisheye calibration needs 4 distortion coefficients (k1..k4), got {n}")
     else:
       require(n in (0, 4, 5, 8, 12, 14), f"pinhole calibration needs 4, 5, 8, 12 or 14 distortion coefficients, got {n}")
+    require(self.image_size is None or (len(self.image_size) == 2 and min(self.image_size) > 0),
+            f"calibration: image size must be two positive numbers (H, W), got {self.image_size}")
 
   @property
   def K(self) -> np.ndarray:
@@ -66,17 +72,121 @@ class Calibration:
     return d
 
 
+# Field names as OpenCV's calibration samples, ROS camera_info and Kalibr-style files spell them.
+_K_KEYS = ("camera_matrix", "K", "cameraMatrix", "intrinsic_matrix")
+_D_KEYS = ("distortion_coefficients", "D", "dist", "dist_coeffs", "distCoeffs")
+_MODEL_KEYS = ("model", "distortion_model", "camera_model")
+_MODELS = {"pinhole": "pinhole", "plumb_bob": "pinhole", "radtan": "pinhole", "rational_polynomial": "pinhole",
+           "opencv": "pinhole", "fisheye": "fisheye", "equidistant": "fisheye", "kannala_brandt": "fisheye"}
+CALIBRATION_FORM = ("OpenCV YAML (cv2.FileStorage) or JSON with camera_matrix (3x3 K), "
+                    "distortion_coefficients (D) and model: pinhole | fisheye")
+
+
 def load_calibration(path: str) -> Calibration:
-  """Reads a JSON calibration {"fx", "fy", "cx", "cy", "dist": [...], "model": "pinhole"|"fisheye"}."""
-  require(os.path.isfile(path), f"{path}: calibration file not found; write a JSON file with fx, fy, cx, cy, dist")
+  """Reads a camera calibration file: OpenCV FileStorage YAML / XML, or JSON.
+
+  Fields (the first spelling found wins):
+    camera_matrix | K           3x3 [fx 0 cx; 0 fy cy; 0 0 1] (or fx, fy, cx, cy as numbers)
+    distortion_coefficients | D | dist   pinhole: 4, 5, 8, 12 or 14 values; fisheye: k1..k4
+    model | distortion_model    pinhole (plumb_bob, radtan, rational_polynomial) or
+                                fisheye (equidistant, kannala_brandt); or fisheye_model: 1
+    image_width, image_height   optional; frames must then have this size
+  Matrices may be OpenCV's `!!opencv-matrix`, ROS's {rows, cols, data} or plain lists.
+  """
+  require(os.path.isfile(path), f"{path}: calibration file not found; pass an {CALIBRATION_FORM}")
+  fields = _read_json(path) if path.lower().endswith(".json") else _read_filestorage(path)
+  try:
+    return _calibration_from_fields(path, fields)
+  except LcdError as e:
+    msg = str(e)
+    raise LcdError(msg if msg.startswith(path) else f"{path}: {msg}") from None
+
+
+def _read_json(path: str) -> dict:
   try:
     with open(path, encoding="utf-8") as f:
       d = json.load(f)
-    return Calibration(fx=float(d["fx"]), fy=float(d["fy"]), cx=float(d["cx"]), cy=float(d["cy"]),
-                       dist=tuple(float(v) for v in d.get("dist", ())), model=d.get("model", "pinhole"))
-  except (ValueError, KeyError, TypeError) as e:
-    raise LcdError(f"{path}: not a calibration file ({type(e).__name__}: {e}); "
-                   "expected JSON with fx, fy, cx, cy, dist and model") from None
+  except (ValueError, UnicodeDecodeError) as e:
+    raise LcdError(f"{path}: not a JSON calibration ({type(e).__name__}: {e}); write {CALIBRATION_FORM}") from None
+  require(isinstance(d, dict), f"{path}: a JSON calibration must be an object with {CALIBRATION_FORM}")
+  # ROS-style {"rows", "cols", "data"} matrices become their data.
+  return {k: (v["data"] if isinstance(v, dict) and "data" in v else v) for k, v in d.items()}
+
+
+def _read_filestorage(path: str) -> dict:
+  """Top-level scalars, strings and matrices of a cv2.FileStorage file as plain Python values."""
+  try:
+    fs = cv2.FileStorage(path, cv2.FILE_STORAGE_READ)
+  except (cv2.error, SystemError):  # OpenCV raises SystemError wrapping cv2.error on a parse error
+    raise LcdError(f"{path}: OpenCV cannot parse this file; write {CALIBRATION_FORM} "
+                   "(e.g. with cv2.FileStorage), or a .json file") from None
+  try:
+    require(fs.isOpened(), f"{path}: OpenCV cannot open this file; write {CALIBRATION_FORM}, or a .json file")
+    root = fs.root()
+    require(root.isMap(), f"{path}: expected a YAML / XML mapping with {CALIBRATION_FORM}")
+    return {k: _node_value(root.getNode(k)) for k in root.keys()}
+  finally:
+    fs.release()
+
+
+def _node_value(node):
+  """A FileNode as a float, a string, a flat list of floats (matrices) or None."""
+  if node.isMap():
+    data = node.getNode("data")  # !!opencv-matrix and ROS {rows, cols, data} alike
+    return None if data.empty() else _node_value(data)
+  if node.isSeq():
+    out = []
+    for i in range(node.size()):
+      v = _node_value(node.at(i))
+      out.extend(v if isinstance(v, list) else [v])
+    return out
+  if node.isString():
+    return node.string()
+  if node.isInt() or node.isReal():
+    return node.real()
+  return None
+
+
+def _first(fields: dict, keys: Sequence[str]):
+  return next((fields[k] for k in keys if fields.get(k) is not None), None)
+
+
+def _numbers(path: str, name: str, value) -> np.ndarray:
+  try:
+    a = np.asarray(value, np.float64).ravel()
+  except (TypeError, ValueError):
+    raise LcdError(f"{path}: {name} must be numbers, got {value!r}") from None
+  require(np.isfinite(a).all(), f"{path}: {name} has non-finite values {a.tolist()}")
+  return a
+
+
+def _calibration_from_fields(path: str, fields: dict) -> Calibration:
+  K = _first(fields, _K_KEYS)
+  if K is None and all(fields.get(k) is not None for k in ("fx", "fy", "cx", "cy")):
+    K = [fields["fx"], 0.0, fields["cx"], 0.0, fields["fy"], fields["cy"], 0.0, 0.0, 1.0]
+  require(K is not None, f"{path}: no camera matrix; add camera_matrix (or K) = [fx 0 cx; 0 fy cy; 0 0 1] "
+                         f"(fields here: {', '.join(fields) or 'none'})")
+  K = _numbers(path, "camera_matrix", K)
+  require(K.size == 9, f"{path}: camera_matrix has {K.size} values; it must be 3x3 [fx 0 cx; 0 fy cy; 0 0 1]")
+  require(K[1] == 0 and K[3] == 0 and np.allclose(K[6:], (0, 0, 1)),
+          f"{path}: camera_matrix {K.reshape(3, 3).tolist()} must be [fx 0 cx; 0 fy cy; 0 0 1] (no skew)")
+  dist = _numbers(path, "distortion_coefficients", _first(fields, _D_KEYS) or [])
+  size = None
+  if fields.get("image_width") is not None and fields.get("image_height") is not None:
+    size = (int(_numbers(path, "image_height", fields["image_height"])[0]),
+            int(_numbers(path, "image_width", fields["image_width"])[0]))
+  return Calibration(fx=float(K[0]), fy=float(K[4]), cx=float(K[2]), cy=float(K[5]),
+                     dist=tuple(float(v) for v in dist), model=_model(path, fields), image_size=size)
+
+
+def _model(path: str, fields: dict) -> str:
+  name = _first(fields, _MODEL_KEYS)
+  if name is None:
+    return "fisheye" if fields.get("fisheye_model") else "pinhole"
+  key = str(name).strip().lower()
+  require(key in _MODELS, f"{path}: unknown camera model {name!r}; use model: pinhole "
+                          "(OpenCV k1 k2 p1 p2 [k3 ...]) or fisheye (k1 k2 k3 k4)")
+  return _MODELS[key]
 
 
 @dataclasses.dataclass
@@ -154,6 +264,91 @@ class FourPoint:
 
   def __call__(self, image: np.ndarray, rng=None) -> np.ndarray:
     return four_point_transform(image, self.corners, self.out_hw)
+
+
+# ----------------------------------------------------------------------------- camera input (spec options)
+
+WARP_FORM = "warp=x1:y1:x2:y2:x3:y3:x4:y4 (four corners in pixels of the undistorted frame, any order)"
+
+
+def parse_warp(text: str) -> np.ndarray:
+  """'x1:y1:x2:y2:x3:y3:x4:y4' -> (4, 2) float32 corners.
+
+  Colons because a dataset spec splits its options on commas; commas and
+  spaces are accepted too, for values that do not pass through a spec.
+  """
+  parts = [p for p in re.split(r"[:,\s]+", str(text).strip()) if p]
+  require(len(parts) == 8, f"warp={text!r}: expected 8 numbers, got {len(parts)}; use {WARP_FORM}")
+  try:
+    values = np.array([float(p) for p in parts], np.float64)
+  except ValueError:
+    raise LcdError(f"warp={text!r}: not all numbers; use {WARP_FORM}") from None
+  require(np.isfinite(values).all(), f"warp={text!r}: corners must be finite; use {WARP_FORM}")
+  corners = values.reshape(4, 2).astype(np.float32)
+  x, y = order_corners(corners).T.astype(np.float64)
+  area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))  # shoelace formula
+  require(area >= 1.0, f"warp={text!r}: the corners enclose no area (collinear?); use {WARP_FORM}")
+  return corners
+
+
+@dataclasses.dataclass
+class CameraCorrection:
+  """Lens undistortion (a calibration file) then a four-point warp, the order raw camera frames need.
+
+  Built from a dataset spec's calib= / warp= by `from_options`; the warp
+  corners are pixels of the undistorted frame. Either part may be absent.
+  """
+  calib_path: str | None = None
+  corners: np.ndarray | None = None
+  undistort: Undistort | None = dataclasses.field(default=None, init=False)
+
+  def __post_init__(self):
+    if self.calib_path is not None:
+      self.undistort = Undistort(load_calibration(self.calib_path))
+
+  @classmethod
+  def from_options(cls, calib: str | None = None, warp: str | None = None) -> "CameraCorrection | None":
+    """None when neither option is given."""
+    if calib is None and warp is None:
+      return None
+    return cls(None if calib is None else os.path.expanduser(calib), None if warp is None else parse_warp(warp))
+
+  def check(self, size_hw: tuple[int, int]) -> None:
+    """One-line errors for frames the calibration or the corners do not fit."""
+    h, w = size_hw
+    want = None if self.undistort is None else self.undistort.calib.image_size
+    if want is not None:
+      require(tuple(want) == (h, w),
+              f"{self.calib_path}: calibrated for {want[0]}x{want[1]} (HxW) frames but these are {h}x{w}; "
+              "undistort frames at the calibrated resolution (resize with size= afterwards)")
+    if self.corners is not None:
+      x, y = self.corners[:, 0], self.corners[:, 1]
+      require((x >= -0.5).all() and (y >= -0.5).all() and (x <= w - 0.5).all() and (y <= h - 0.5).all(),
+              f"warp corners {self.corners.tolist()} reach outside the {h}x{w} (HxW) frame; "
+              f"give them in pixels of the frame, {WARP_FORM}")
+
+  def __call__(self, image: np.ndarray, rng=None) -> np.ndarray:
+    if self.undistort is not None:
+      image = self.undistort(image)
+    if self.corners is not None:
+      image = four_point_transform(image, self.corners)
+    return image
+
+  def apply(self, frames_NxHxW: np.ndarray, size_hw: tuple[int, int] | None = None) -> np.ndarray:
+    """Corrects every frame, then resizes it to size_hw (area averaging) when given."""
+    self.check(frames_NxHxW.shape[1:])
+
+    def one(im):
+      out = self(im)
+      return out if size_hw is None else image_io.resize(out, size_hw)
+
+    first = one(frames_NxHxW[0])
+    # Filled in place: frame by frame, no second full-size copy of the sequence.
+    out = np.empty((len(frames_NxHxW),) + first.shape, np.uint8)
+    out[0] = first
+    for i in range(1, len(frames_NxHxW)):
+      out[i] = one(frames_NxHxW[i])
+    return out
 
 
 # ----------------------------------------------------------------------------- photometric

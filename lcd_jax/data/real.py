@@ -1,7 +1,8 @@
 """Loaders for real datasets as distributed: FAB-MAP (City Centre, New College), KITTI odometry, VPR-Bench.
 
 Every loader reads image folders in natural sort order as grey uint8 frames,
-resized while decoding when the spec has size=HxW, through the frame cache
+resized while decoding when the spec has size=HxW (unless calib= / warp= need
+the raw frames first, see `specs.decode_size`), through the frame cache
 (`lcd_jax.data.cache`). Ground-truth files go through `groundtruth.load_matrix`.
 """
 
@@ -12,7 +13,7 @@ import os
 
 import numpy as np
 
-from lcd_jax.data import cache, groundtruth
+from lcd_jax.data import cache, groundtruth, specs
 from lcd_jax.data import images as image_io
 from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
 from lcd_jax.errors import LcdError, require
@@ -28,7 +29,7 @@ CAMERAS = ("left", "right", "both")
 
 
 def _size(spec):
-  return image_io.parse_size(spec.options["size"]) if "size" in spec.options else None
+  return specs.decode_size(spec)
 
 
 def _int_option(spec, key: str, default: int) -> int:

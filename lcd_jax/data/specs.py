@@ -9,6 +9,14 @@ Options understood for every scheme:
     val_fraction=F  fraction held out for split=val (default 0.2)
     exclude=W       exclusion window override (frames)
     limit=N         keep only the first N frames (after the split)
+Camera options, for every scheme that yields camera images (all but synthetic):
+    calib=FILE      undistort every frame with this calibration (OpenCV YAML or JSON:
+                    camera_matrix / K, distortion_coefficients / D, model pinhole | fisheye;
+                    see preprocess.load_calibration)
+    warp=x1:y1:x2:y2:x3:y3:x4:y4
+                    four-point transform of that quadrilateral (pixels of the undistorted
+                    frame, any order) to a rectangle; colons, since options split on commas
+    Order: undistort, warp, then size=. Frames are decoded at full resolution first.
 Scheme-specific options are documented on each loader.
 """
 
@@ -21,11 +29,13 @@ import numpy as np
 
 from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
 from lcd_jax.data import images as image_io
+from lcd_jax.data import preprocess
 from lcd_jax.errors import LcdError, require
 from lcd_jax.io_utils import open_npz
 
-SCHEMES = ("npz", "folder", "nordland", "synthetic", "fabmap", "kitti", "vprbench")
-COMMON_OPTIONS = ("size", "split", "val_fraction", "exclude", "limit")
+SCHEMES = ("npz", "folder", "nordland", "synthetic", "fabmap", "kitti", "vprbench", "video")
+CAMERA_OPTIONS = ("calib", "warp")
+COMMON_OPTIONS = ("size", "split", "val_fraction", "exclude", "limit") + CAMERA_OPTIONS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,16 +74,28 @@ def load_dataset(text: str, **overrides) -> Dataset:
   spec = parse_spec(text)
   if overrides:
     spec = dataclasses.replace(spec, options={**spec.options, **{k: str(v) for k, v in overrides.items()}})
+  correction = camera_correction(spec)
   ds = _LOADERS[spec.scheme](spec)
-  return _apply_common_options(ds, spec)
+  return _apply_common_options(ds, spec, correction)
 
 
-def _apply_common_options(ds: Dataset, spec: Spec) -> Dataset:
-  if "size" in spec.options:
-    size = image_io.parse_size(spec.options["size"])
-    if ds.image_size != size:
-      ds = dataclasses.replace(ds, frames=image_io.resize(ds.frames, size),
-                               queries=None if ds.queries is None else image_io.resize(ds.queries, size))
+def camera_correction(spec: Spec) -> preprocess.CameraCorrection | None:
+  """The spec's calib= / warp= as one op (None without them); bad values fail here, before any decoding."""
+  given = [k for k in CAMERA_OPTIONS if k in spec.options]
+  require(not given or spec.scheme != "synthetic",
+          f"{spec.text}: {' and '.join(k + '=' for k in given)} only apply to camera images; synthetic frames "
+          "are rendered without a lens, so drop them")
+  return preprocess.CameraCorrection.from_options(spec.get("calib"), spec.get("warp"))
+
+
+def decode_size(spec: Spec) -> tuple[int, int] | None:
+  """The size loaders may resize to while decoding: none with calib= / warp=, which need the raw frames."""
+  if "size" not in spec.options or any(k in spec.options for k in CAMERA_OPTIONS):
+    return None
+  return image_io.parse_size(spec.options["size"])
+
+
+def _apply_common_options(ds: Dataset, spec: Spec, correction: preprocess.CameraCorrection | None = None) -> Dataset:
   if "split" in spec.options:
     ds = ds.split(spec.options["split"], float(spec.get("val_fraction", 0.2)))
   if "limit" in spec.options:
@@ -84,9 +106,22 @@ def _apply_common_options(ds: Dataset, spec: Spec) -> Dataset:
                              gt=None if ds.gt is None else ds.gt[:n, :n],
                              extras={k: (v[:n] if isinstance(v, np.ndarray) and len(v) == ds.n_frames else v)
                                      for k, v in ds.extras.items()})
+  ds = _apply_pixels(ds, spec, correction)
   if "exclude" in spec.options:
     ds = dataclasses.replace(ds, exclude=int(spec.options["exclude"]))
   return dataclasses.replace(ds, name=spec.text)
+
+
+def _apply_pixels(ds: Dataset, spec: Spec, correction: preprocess.CameraCorrection | None) -> Dataset:
+  """Camera correction then size=; after split / limit, since per-frame work on dropped frames is wasted."""
+  size = image_io.parse_size(spec.options["size"]) if "size" in spec.options else None
+  if correction is not None:
+    return dataclasses.replace(ds, frames=correction.apply(ds.frames, size),
+                               queries=None if ds.queries is None else correction.apply(ds.queries, size))
+  if size is not None and ds.image_size != size:
+    ds = dataclasses.replace(ds, frames=image_io.resize(ds.frames, size),
+                             queries=None if ds.queries is None else image_io.resize(ds.queries, size))
+  return ds
 
 
 def _as_frames(arr: np.ndarray, where: str) -> np.ndarray:
@@ -146,7 +181,7 @@ def _load_folder(spec: Spec) -> Dataset:
   """folder:DIR[,gt=FILE][,gt_key=NAME]: images in natural sort order, optional GT matrix file (see groundtruth.py)."""
   paths = image_io.list_images(spec.path)
   from lcd_jax.data import cache
-  frames = cache.read_images_cached(paths, size=image_io.parse_size(spec.options["size"]) if "size" in spec.options else None)
+  frames = cache.read_images_cached(paths, size=decode_size(spec))
   gt = None
   if spec.get("gt"):
     from lcd_jax.data import groundtruth
@@ -175,6 +210,11 @@ def _load_vprbench(spec: Spec) -> Dataset:
   return real.load_vprbench(spec)
 
 
+def _load_video(spec: Spec) -> Dataset:
+  from lcd_jax.data import video
+  return video.load_video(spec)
+
+
 _LOADERS = {
     "npz": _load_npz,
     "nordland": _load_nordland,
@@ -183,4 +223,5 @@ _LOADERS = {
     "fabmap": _load_fabmap,
     "kitti": _load_kitti,
     "vprbench": _load_vprbench,
+    "video": _load_video,
 }
