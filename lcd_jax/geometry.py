@@ -48,8 +48,13 @@ class GeometryResult:
 
 @dataclasses.dataclass(frozen=True)
 class Features:
-  points_Nx2: np.ndarray           # float32 keypoint positions
+  points_Nx2: np.ndarray           # float32 keypoint positions (of the upscaled image)
   descriptors: np.ndarray | None   # (N, 32) uint8, None when no keypoint was found
+  scale: float = 1.0               # upscaled / source size
+
+  def source_points(self) -> np.ndarray:
+    """Keypoints in source-image pixels (OpenCV's resize aligns pixel centres)."""
+    return (self.points_Nx2 + 0.5) / self.scale - 0.5
 
 
 def usable(image_shape, params: GeometricParams = GeometricParams()) -> tuple[bool, str]:
@@ -61,39 +66,44 @@ def usable(image_shape, params: GeometricParams = GeometricParams()) -> tuple[bo
   return True, ""
 
 
-def _prepare(image_HxW: np.ndarray, min_height: int) -> np.ndarray:
+def _prepare(image_HxW: np.ndarray, min_height: int) -> tuple[np.ndarray, float]:
   h, w = image_HxW.shape
   if h >= min_height:
-    return image_HxW
+    return image_HxW, 1.0
   f = min_height / h
-  return cv2.resize(image_HxW, (int(round(w * f)), min_height), interpolation=cv2.INTER_LINEAR)
+  return cv2.resize(image_HxW, (int(round(w * f)), min_height), interpolation=cv2.INTER_LINEAR), f
 
 
 def orb_features(image_HxW: np.ndarray, params: GeometricParams = GeometricParams()) -> Features:
   """ORB keypoints and descriptors of one grey image."""
   image_HxW = np.asarray(image_HxW)
   require(image_HxW.ndim == 2, f"geometric verification needs grey (H, W) frames, got shape {image_HxW.shape}")
-  img = _prepare(np.ascontiguousarray(image_HxW, np.uint8), params.min_height)
+  img, scale = _prepare(np.ascontiguousarray(image_HxW, np.uint8), params.min_height)
   orb = cv2.ORB_create(nfeatures=params.n_features, edgeThreshold=15, patchSize=15, fastThreshold=10)
   kps, des = orb.detectAndCompute(img, None)
-  return Features(np.array([k.pt for k in kps], np.float32).reshape(-1, 2), des)
+  return Features(np.array([k.pt for k in kps], np.float32).reshape(-1, 2), des, scale)
+
+
+def match_indices(a: Features, b: Features, params: GeometricParams = GeometricParams()) -> np.ndarray:
+  """(K, 2) indices [i in a, j in b] of the ORB matches that pass Lowe's ratio test."""
+  if a.descriptors is None or b.descriptors is None or len(a.descriptors) < 2 or len(b.descriptors) < 2:
+    return np.zeros((0, 2), np.int64)
+  knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(a.descriptors, b.descriptors, k=2)
+  good = [(m[0].queryIdx, m[0].trainIdx) for m in knn if len(m) == 2 and m[0].distance < params.ratio * m[1].distance]
+  return np.array(good, np.int64).reshape(-1, 2)
 
 
 def verify_features(a: Features, b: Features, params: GeometricParams = GeometricParams()) -> GeometryResult:
   """How many ORB matches of two frames agree on one fundamental matrix."""
-  if a.descriptors is None or b.descriptors is None or len(a.descriptors) < 2 or len(b.descriptors) < 2:
-    return GeometryResult(False, 0, 0)
-  knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(a.descriptors, b.descriptors, k=2)
-  good = [m[0] for m in knn if len(m) == 2 and m[0].distance < params.ratio * m[1].distance]
-  if len(good) < 8:
-    return GeometryResult(False, 0, len(good))
-  src = a.points_Nx2[[m.queryIdx for m in good]]
-  dst = b.points_Nx2[[m.trainIdx for m in good]]
+  pairs = match_indices(a, b, params)
+  if len(pairs) < 8:
+    return GeometryResult(False, 0, len(pairs))
+  src, dst = a.points_Nx2[pairs[:, 0]], b.points_Nx2[pairs[:, 1]]
   # 100 iterations: world 1's re-ranked R@1 / AP as with 300 (0.658 / 0.631 vs 0.660 / 0.633) in two
   # thirds of the time; LO-RANSAC (USAC) is faster still but fits ~14 inliers to unrelated matches.
   F, inl = cv2.findFundamentalMat(src, dst, cv2.FM_RANSAC, params.ransac_threshold, 0.99, 100)
   n_in = int(inl.sum()) if F is not None and inl is not None else 0
-  return GeometryResult(n_in >= params.min_inliers, n_in, len(good))
+  return GeometryResult(n_in >= params.min_inliers, n_in, len(pairs))
 
 
 def verify_pair(image_a: np.ndarray, image_b: np.ndarray, params: GeometricParams = GeometricParams()) -> GeometryResult:

@@ -14,6 +14,7 @@ SUBCOMMANDS = {
     "eval": "evaluate a workdir and/or baselines on a dataset, per PROTOCOL.md",
     "sweep": "run every point of a config's get_sweep() and summarise",
     "detect": "run the online loop detector over a sequence",
+    "slam": "correct a map with the detected loops: relative poses, gtsam pose graph, evo errors",
     "bench": "measure speed (encode, train step, search, render) against references",
     "demo": "the main job on the built-in procedural world",
     "world": "render the procedural world: sample frames and ground truth pictures",

@@ -13,6 +13,7 @@ import os
 
 import numpy as np
 
+from lcd_jax import se2
 from lcd_jax.data import cache, groundtruth, specs
 from lcd_jax.data import images as image_io
 from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
@@ -224,6 +225,7 @@ def load_kitti(spec) -> Dataset:
             f"{poses_path}: {len(poses)} poses but {len(paths)} images in {os.path.join(seq_dir, camera)}; "
             "pass the poses file of this sequence")
     extras["position"] = poses[:, :, 3].astype(np.float32)
+    extras["poses"] = se2.from_camera_poses(poses).astype(np.float32)   # planar (x, y, heading), as the world's
     extras["poses_file"] = poses_path
     if gt is None:
       radius = _float_option(spec, "radius", KITTI_RADIUS_M)

@@ -13,9 +13,11 @@ Public functions:
   render(world, poses_Nx3, t_N, dynamic=True, looks=None, size=(96, 336))
       -> (frames_NxHxW uint8, labels_NxHxW uint8)       any poses; labels 0 sky 1 floor 2 wall 3 dynamic
   iter_frames(spec_or_config, chunk=1024) -> Iterator[FrameChunk]   bounded memory, any length
+  Sequence.odometry / .intrinsics                      drifting odometry (N, 3), pinhole K per frame (N, 3, 3)
   gt_pairs(poses, radius, max_angle, gap) -> (K, 2) [i, j]  sparse GT (spatial grid)
   gt_matrix(...) -> N x N bool                         dense GT (strictly lower triangular)
   load_synthetic(spec) -> Dataset                      the `synthetic:` scheme of lcd_jax.data.specs
+      (extras: poses, odometry, intrinsics, labels, traversal, season, and depth with depth=1)
   measure_render_speed(size, batch, seconds) -> frames per second
 
 Spec: synthetic:frames=2000,seed=0,size=96x336,dynamic=48,... (every knob has a default;
@@ -62,6 +64,10 @@ KNOBS = {
     "fov": (float, 90.0, 20.0, 170.0, "horizontal field of view (degrees)"),
     "vfov": (float, 50.0, 10.0, 120.0, "vertical field of view (degrees)"),
     "steps": (int, 48, 4, 512, "ray-casting steps per ray (view distance in cells)"),
+    "depth": (int, 0, 0, 1, "1 = also render per-pixel depth (an RGB-D camera; float16, units)"),
+    "odom_noise": (float, 0.05, 0.0, 1.0, "odometry: translation noise (fraction of each step)"),
+    "odom_heading": (float, 0.003, 0.0, 1.0, "odometry: heading noise per frame (radians)"),
+    "odom_bias": (float, 0.004, -1.0, 1.0, "odometry: heading bias (radians per unit driven)"),
 }
 # Options of every spec scheme, handled by lcd_jax.data.specs (size is also used here).
 COMMON = ("size", "split", "val_fraction", "exclude", "limit")
@@ -90,6 +96,10 @@ class WorldConfig:
   fov: float = 90.0
   vfov: float = 50.0
   steps: int = 48
+  depth: int = 0
+  odom_noise: float = 0.05
+  odom_heading: float = 0.003
+  odom_bias: float = 0.004
 
   @property
   def gt_gap(self) -> int:
@@ -146,6 +156,13 @@ class Sequence:
   t: np.ndarray            # (N,) float32: time of each frame (moves the objects)
   traversal: np.ndarray    # (N,) int32: which traversal (lap) each frame belongs to
   looks: dict              # per-frame appearance arrays (see world_traj.make_looks)
+  odometry: np.ndarray     # (N, 3) float32: the drifting odometry trajectory (world_traj.make_odometry)
+
+  @property
+  def intrinsics(self) -> np.ndarray:
+    """(N, 3, 3) pinhole K of every frame (the principal point follows the pitch)."""
+    c = self.config
+    return world_render.intrinsics(c.size[0], c.size[1], c.fov, c.vfov, self.looks["pitch"])
 
 
 def make_sequence(config: WorldConfig) -> Sequence:
@@ -155,17 +172,20 @@ def make_sequence(config: WorldConfig) -> Sequence:
                                              pose_noise=config.pose_noise)
   looks = world_traj.make_looks(trav, config.seed, light=config.light, noise=config.noise, pitch_N=pitch)
   t = np.arange(config.frames, dtype=np.float32)
-  return Sequence(config, world, poses, t, trav, looks)
+  odometry = world_traj.make_odometry(poses, config.seed, noise=config.odom_noise,
+                                      heading_noise=config.odom_heading, bias=config.odom_bias)
+  return Sequence(config, world, poses, t, trav, looks, odometry)
 
 
 def render(world: World, poses_Nx3, t_N, dynamic: bool = True, looks: dict | None = None,
            size: tuple[int, int] = (96, 336), fov: float = 90.0, vfov: float = 50.0, steps: int = 48,
-           batch: int = DEFAULT_BATCH, _arrays=None):
-  """Renders any poses -> (frames_NxHxW uint8, labels_NxHxW uint8).
+           batch: int = DEFAULT_BATCH, with_depth: bool = False, _arrays=None):
+  """Renders any poses -> (frames_NxHxW uint8, labels_NxHxW uint8[, depth_NxHxW float16]).
 
   `t_N` (frame times) places the moving objects; `dynamic=False` leaves them out, and
   everything else (noise included) stays identical, so two renders differ exactly
   where the labels say 3. `looks` defaults to a neutral summer look without noise.
+  `with_depth` adds the depth along the optical axis (units; 0 = no return, e.g. sky).
   """
   poses = np.asarray(poses_Nx3, np.float32)
   t = np.asarray(t_N, np.float32).reshape(-1)
@@ -174,35 +194,34 @@ def render(world: World, poses_Nx3, t_N, dynamic: bool = True, looks: dict | Non
   n = len(poses)
   looks = world_traj.neutral_looks(n, world.seed) if looks is None else looks
   dynamic = bool(dynamic) and world.n_objects > 0
-  fn = world_render.jitted_renderer(int(size[0]), int(size[1]), float(fov), float(vfov), dynamic, int(steps))
+  fn = world_render.jitted_renderer(int(size[0]), int(size[1]), float(fov), float(vfov), dynamic, int(steps),
+                                    bool(with_depth))
   arrays = world_render.device_arrays(world) if _arrays is None else _arrays
-  frames = np.empty((n, size[0], size[1]), np.uint8)
-  labels = np.empty((n, size[0], size[1]), np.uint8)
+  out = [np.empty((n, size[0], size[1]), np.uint8), np.empty((n, size[0], size[1]), np.uint8)]
+  if with_depth:
+    out.append(np.empty((n, size[0], size[1]), np.float16))
   for a in range(0, n, batch):
     b = min(n, a + batch)
     # Pad every batch to the same size: one compile per shape, and chunking never changes pixels.
     idx = np.minimum(np.arange(a, a + batch), b - 1)
     lk = {k: v[idx] for k, v in looks.items()}
-    img, lab = fn(arrays, poses[idx], t[idx], lk)
-    frames[a:b] = np.asarray(img)[:b - a]
-    labels[a:b] = np.asarray(lab)[:b - a]
-  return frames, labels
+    for dst, src in zip(out, fn(arrays, poses[idx], t[idx], lk)):
+      dst[a:b] = np.asarray(src)[:b - a]
+  return tuple(out)
 
 
-def render_frames(seq: Sequence, indices, dynamic: bool = True, arrays=None, batch: int = DEFAULT_BATCH):
+def render_frames(seq: Sequence, indices, dynamic: bool = True, arrays=None, batch: int = DEFAULT_BATCH,
+                  with_depth: bool = False):
   """Frames `indices` of a sequence exactly as the full sequence has them (or without the moving
-  objects when dynamic=False) -> (frames, labels)."""
+  objects when dynamic=False) -> (frames, labels[, depth])."""
   idx = np.asarray(indices, np.int64).reshape(-1)
   require(idx.size == 0 or (idx.min() >= 0 and idx.max() < len(seq.poses)),
           f"render_frames: indices must lie in 0..{len(seq.poses) - 1}")
   c = seq.config
   looks = {k: v[idx] for k, v in seq.looks.items()}
   return render(seq.world, seq.poses[idx], seq.t[idx], dynamic=dynamic and c.dynamic > 0, looks=looks,
-                size=c.size, fov=c.fov, vfov=c.vfov, steps=c.steps, batch=batch, _arrays=arrays)
-
-
-def _render_sequence(seq: Sequence, lo: int, hi: int, arrays=None, batch: int = DEFAULT_BATCH):
-  return render_frames(seq, np.arange(lo, hi), arrays=arrays, batch=batch)
+                size=c.size, fov=c.fov, vfov=c.vfov, steps=c.steps, batch=batch, with_depth=with_depth,
+                _arrays=arrays)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,7 +248,7 @@ def iter_frames(spec_or_config, chunk: int = 1024, batch: int = DEFAULT_BATCH,
     starts = tqdm(starts, desc="render", unit="chunk")
   for a in starts:
     b = min(cfg.frames, a + chunk)
-    frames, labels = _render_sequence(seq, a, b, arrays=arrays, batch=batch)
+    frames, labels = render_frames(seq, np.arange(a, b), arrays=arrays, batch=batch)
     yield FrameChunk(a, frames, labels, seq.poses[a:b])
 
 
@@ -240,12 +259,15 @@ def load_synthetic(spec) -> Dataset:
           f"synthetic:frames={cfg.frames}: a dense in-memory data set holds at most {MAX_DENSE_FRAMES} frames "
           "(N x N ground truth); stream longer sequences with lcd_jax.data.world.iter_frames and gt_pairs")
   seq = make_sequence(cfg)
-  frames, labels = _render_sequence(seq, 0, cfg.frames)
+  frames, labels, *depth = render_frames(seq, np.arange(cfg.frames), with_depth=bool(cfg.depth))
   gt = gt_matrix(seq.poses, cfg.radius, cfg.max_angle, cfg.gt_gap)
   name = spec if isinstance(spec, str) else spec.text
+  extras = {"poses": seq.poses, "odometry": seq.odometry, "intrinsics": seq.intrinsics, "labels": labels,
+            "traversal": seq.traversal, "season": seq.looks["season"], "config": dataclasses.asdict(cfg)}
+  if depth:
+    extras["depth"] = depth[0]
   return Dataset(name=name, protocol=IN_SEQUENCE, frames=frames, gt=gt, exclude=cfg.exclude, tolerance=2,
-                 extras={"poses": seq.poses, "labels": labels, "traversal": seq.traversal,
-                         "season": seq.looks["season"], "config": dataclasses.asdict(cfg)})
+                 extras=extras)
 
 
 def measure_render_speed(size: tuple[int, int] = (96, 336), batch: int = DEFAULT_BATCH, seconds: float = 3.0,

@@ -88,8 +88,7 @@ def render_columns(arr: dict, pose_Bx3, t_B, look: dict, *, height: int, width: 
   hm, wmap = arr["cell_tex"].shape
   n_k = n_tex // (wm.N_SEASONS * tex_u * tex_v)
   tan_h = math.tan(math.radians(fov_deg) / 2)
-  f_h = (W / 2) / tan_h                              # focal lengths in pixels
-  f_v = (H / 2) / math.tan(math.radians(vfov_deg) / 2)
+  f_h, f_v = focal_lengths(H, W, fov_deg, vfov_deg)
   cam_h = wm.CAM_HEIGHT
 
   px, py, th = pose_Bx3[:, 0:1], pose_Bx3[:, 1:2], pose_Bx3[:, 2:3]
@@ -169,7 +168,7 @@ def render_columns(arr: dict, pose_Bx3, t_B, look: dict, *, height: int, width: 
   tone_k = (2.0 * (jnp.exp2(1.0 - look["gamma"]) - 1.0)).clip(-1.0, 1.0)
   cols = dict(zr_a=zr_a, zr_b=zr_b, col_base=col_base, top=top, bot=bot, wall_mul=wall_mul,
               wall_add=wall_add, sky_row=sky_row, floor_row=floor_row, gain=look["gain"] / 255.0,
-              tone_k=tone_k)
+              tone_k=tone_k, dist=jnp.where(hit, dist, 0.0), hor=hor)
   if dynamic:
     cols["spr"] = spr
   return cols
@@ -202,6 +201,21 @@ def render_pixels(arr: dict, cols: dict, look: dict, *, height: int, width: int,
   val = val + look["sigma"][:, None, None] * _hash_noise(look["key"], H, W)
   img = jnp.clip(val + 0.5, 0, 255).astype(jnp.uint8)
   return img, label
+
+
+def render_depth(arr: dict, cols: dict, *, height: int, width: int, f_v: float, dynamic: bool):
+  """Per pixel (B, H, W) float32 depth along the optical axis (units); 0 where nothing is hit (sky, haze)."""
+  H = height
+  y3 = jnp.arange(H, dtype=jnp.float32)[None, :, None]
+  c_ = lambda a: a[:, None, :]
+  hor = cols["hor"][:, :, None]                                         # (B, 1, 1)
+  floor = f_v * wm.CAM_HEIGHT / jnp.maximum(y3 + 0.5 - hor, 0.5)        # the ground plane seen at row y
+  wall = jnp.broadcast_to(c_(cols["dist"]), (cols["dist"].shape[0], H, width))
+  depth = jnp.where(y3 < c_(cols["top"]), 0.0, jnp.where(y3 >= c_(cols["bot"]), floor, wall))
+  if dynamic:
+    alpha, _ = _sprite_pixels(cols["spr"], y3)
+    depth = jnp.where(alpha, c_(cols["spr"]["d"]), depth)
+  return depth
 
 
 def _sprites_per_column(arr, px, py, dx, dy, t_B, wall_dist, f_h, f_v, tan_h, hor, W, cam_h, haze):
@@ -251,7 +265,7 @@ def _sprites_per_column(arr, px, py, dx, dy, t_B, wall_dist, f_h, f_v, tan_h, ho
       "on": any_cover, "top": col(top), "inv_h": 1.0 / jnp.maximum(col(bot) - col(top), 1e-3),
       "v1": band_v[..., 0], "v2": band_v[..., 1],
       "m0": au < half[..., 0], "m1": au < half[..., 1], "m2": (au < half[..., 2]) & (au >= gap),
-      "s0": shade[..., 0], "s1": shade[..., 1], "s2": shade[..., 2],
+      "s0": shade[..., 0], "s1": shade[..., 1], "s2": shade[..., 2], "d": d_c,
   }
 
 
@@ -281,20 +295,45 @@ def _hash_noise(key_B, H, W):
   return ((u1 + u2) * (1.0 / 65535.0) - 1.0) * np.float32(math.sqrt(6.0))
 
 
+def focal_lengths(height: int, width: int, fov_deg: float, vfov_deg: float) -> tuple[float, float]:
+  """(f_h, f_v) in pixels of the ray caster's camera."""
+  return (width / 2) / math.tan(math.radians(fov_deg) / 2), (height / 2) / math.tan(math.radians(vfov_deg) / 2)
+
+
+def intrinsics(height: int, width: int, fov_deg: float, vfov_deg: float, pitch_N) -> np.ndarray:
+  """Per-frame pinhole K (N, 3, 3), OpenCV convention (pixel centres at integers).
+
+  Pitch moves the horizon row, which for this camera is a shift of the principal point.
+  """
+  f_h, f_v = focal_lengths(height, width, fov_deg, vfov_deg)
+  pitch = np.asarray(pitch_N, np.float64).reshape(-1)
+  K = np.zeros((len(pitch), 3, 3), np.float64)
+  K[:, 0, 0], K[:, 1, 1], K[:, 2, 2] = f_h, f_v, 1.0
+  K[:, 0, 2] = width / 2 - 0.5
+  K[:, 1, 2] = height / 2 + pitch - 0.5
+  return K
+
+
 @functools.lru_cache(maxsize=None)
 def jitted_renderer(height: int, width: int, fov_deg: float, vfov_deg: float, dynamic: bool,
-                    max_steps: int):
+                    max_steps: int, with_depth: bool = False):
   """`render_batch` for one static configuration, jitted and cached (one compile per shape).
 
   The two stages are jitted apart on purpose: inside one program XLA (CPU) fuses the
   column computations (sin, cos, divisions, gathers) into the per-pixel loop and redoes
-  them for every row, which made rendering 2-3x slower.
+  them for every row, which made rendering 2-3x slower. With `with_depth` the render
+  returns (grey, label, depth).
   """
   columns = jax.jit(functools.partial(render_columns, height=height, width=width, fov_deg=fov_deg,
                                       vfov_deg=vfov_deg, dynamic=dynamic, max_steps=max_steps))
   pixels = jax.jit(functools.partial(render_pixels, height=height, width=width, dynamic=dynamic))
+  depth = jax.jit(functools.partial(render_depth, height=height, width=width, dynamic=dynamic,
+                                    f_v=focal_lengths(height, width, fov_deg, vfov_deg)[1]))
 
   def render(arr, pose_Bx3, t_B, look):
-    return pixels(arr, columns(arr, pose_Bx3, t_B, look), look)
+    cols = columns(arr, pose_Bx3, t_B, look)
+    if with_depth:
+      return (*pixels(arr, cols, look), depth(arr, cols))
+    return pixels(arr, cols, look)
   render.stages = (columns, pixels)
   return render

@@ -17,6 +17,7 @@ import math
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
+from lcd_jax import se2
 from lcd_jax.data import world_map as wm
 
 
@@ -224,3 +225,25 @@ def pairs_to_matrix(pairs: np.ndarray, n: int) -> np.ndarray:
 def gt_matrix(poses_Nx3: np.ndarray, radius: float = 1.0, max_angle: float = 35.0, gap: int = 50) -> np.ndarray:
   """Dense N x N ground truth (strictly lower triangular) from poses; see `gt_pairs`."""
   return pairs_to_matrix(gt_pairs(poses_Nx3, radius, max_angle, gap), len(poses_Nx3))
+
+
+def make_odometry(poses_Nx3: np.ndarray, seed: int, *, noise: float = 0.05, heading_noise: float = 0.003,
+                  bias: float = 0.004) -> np.ndarray:
+  """Wheel odometry that drifts: the trajectory (N, 3) integrated from noisy relative poses.
+
+  Each step's true motion (forward, right, turn) gets multiplicative translation noise
+  (`noise` x its length, forward and sideways), additive heading noise (`heading_noise`
+  rad) and a heading bias (`bias` rad per unit driven), seeded, so drift grows with the
+  distance as a real robot's does. Starts at the true first pose.
+  """
+  poses = np.asarray(poses_Nx3, np.float64)
+  if len(poses) < 2:
+    return poses.astype(np.float32)
+  rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x0D0]))
+  steps = se2.between(poses[:-1], poses[1:])
+  dist = np.hypot(steps[:, 0], steps[:, 1])
+  n = rng.normal(size=(len(steps), 3))
+  noisy = np.stack([steps[:, 0] * (1 + noise * n[:, 0]),
+                    steps[:, 1] + noise * dist * n[:, 1],
+                    steps[:, 2] + heading_noise * n[:, 2] + bias * dist], -1)
+  return se2.integrate(poses[0], noisy).astype(np.float32)
