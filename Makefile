@@ -20,7 +20,7 @@ demo: install
 	$(BIN)/lcd demo --workdir runs/demo
 
 test: install
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests
 
 bench: install
 	$(BIN)/lcd bench --json runs/bench.json

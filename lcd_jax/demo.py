@@ -4,9 +4,11 @@ Trains the general place descriptor (`configs/general_siamese.py`: a Siamese tri
 embedding fused with HOG, whitened) on three procedural worlds (seeds 1-3), then scores
 it per PROTOCOL.md on a world it has never seen (seed 0) beside the classic baselines,
 each also after sequence matching and geometric re-ranking (`lcd eval --seq 10 --verify 5`),
-and streams that world through the online detector with its calibrated threshold.
+streams that world through the online detector with its calibrated threshold, and
+corrects the world's drifting odometry with the loops it reported (`lcd slam`).
 Writes into the workdir: `model/` (the training workdir), `eval.json` with `eval_pr.png`
-and `eval_similarity.png`, `world_frames.png` / `world_gt.png`.
+and `eval_similarity.png`, `world_frames.png` / `world_gt.png`, and `slam/` (trajectories,
+`slam_metrics.json`, `slam_trajectory.png`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from lcd_jax.detector.config import default_config
 from lcd_jax.detector.evaluate import evaluate_result, process_sequence
 from lcd_jax.eval import runner
 from lcd_jax.data.world_figures import draw_world
+from lcd_jax.slam import pipeline
+from lcd_jax.slam.run import reported_loops, slam_inputs, write_outputs
 from lcd_jax.train.loop import train_and_evaluate
 
 CONFIGS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
@@ -34,7 +38,7 @@ def run_demo(workdir: str = "runs/demo", *, steps: int | None = None, train_spec
   """steps / train_spec / overrides: changes to configs/general_siamese.py (None: its own)."""
   from lcd_jax import api
   os.makedirs(workdir, exist_ok=True)
-  print(f"demo: 1/4 drawing the world into {workdir}/world_*.png")
+  print(f"demo: 1/5 drawing the world into {workdir}/world_*.png")
   draw_world(eval_spec, workdir)
   changes = dict(overrides or {})
   if steps is not None:
@@ -42,34 +46,54 @@ def run_demo(workdir: str = "runs/demo", *, steps: int | None = None, train_spec
   if train_spec is not None:
     changes["data"] = train_spec
   config = load_config(os.path.join(CONFIGS, "general_siamese.py"), changes)
-  print(f"demo: 2/4 training the general descriptor on {config.data} ({config.num_steps} steps; rerun resumes)")
+  print(f"demo: 2/5 training the general descriptor on {config.data} ({config.num_steps} steps; rerun resumes)")
   model_dir = os.path.join(workdir, "model")
   train_and_evaluate(config, model_dir)
   model = api.load(model_dir)
-  print(f"demo: 3/4 evaluating on the unseen world {eval_spec}")
+  print(f"demo: 3/5 evaluating on the unseen world {eval_spec}")
   dataset = load_dataset(eval_spec)
   methods = {"model": runner.model_method(model)}
   methods.update({b: runner.baseline_method(b) for b in baselines})
   # Sequence matching and verification for the model and the strongest baseline (the ORB checks
   # take ~30 s a method here).
   report = runner.evaluate(dataset, methods, stages=stages, staged_methods=("model", "hog"))
+  written = [os.path.join(workdir, n) for n in ("world_frames.png", "world_gt.png")]
   if detector:
-    print("demo: 4/4 streaming it through the online detector")
-    report.summary["rows"].insert(2, detector_row(model, model_dir, dataset))
-  written = runner.write_outputs(report, dataset, os.path.join(workdir, "eval.json"))
+    print("demo: 4/5 streaming it through the online detector")
+    row, result = detector_row(model, model_dir, dataset)
+    report.summary["rows"].insert(2, row)
+    print("demo: 5/5 correcting the drifting odometry with the detected loops (lcd slam)")
+    slam = correct_world_map(eval_spec, reported_loops(result), os.path.join(workdir, "slam"))
+    report.summary["slam"] = slam
+    written.append(os.path.join(workdir, "slam", "slam_trajectory.png"))
+  written = runner.write_outputs(report, dataset, os.path.join(workdir, "eval.json")) + written
   print(runner.format_table(report.summary))
-  print("demo: wrote " + ", ".join(written + [os.path.join(workdir, n) for n in ("world_frames.png", "world_gt.png")]))
+  if detector:
+    print(f"map: ATE {slam['ate_rmse_odometry']:.3f} (odometry) -> {slam['ate_rmse_optimised']:.3f} (optimised), "
+          f"{slam['n_loops']} loop edges, {slam['n_false_loops']} false")
+  print("demo: wrote " + ", ".join(written))
   return report.summary
 
 
-def detector_row(model, model_dir: str, dataset) -> dict:
-  """The online detector (default config, the model's calibrated threshold) over `dataset`."""
+def correct_world_map(eval_spec: str, loops, out_dir: str) -> dict:
+  """`lcd slam` on the evaluation world with the detector's loops (the world renders its depth)."""
+  world = load_dataset(eval_spec + ",depth=1")
+  inputs = slam_inputs(world)
+  result = pipeline.correct_map(inputs, loops, exclude=int(world.exclude))
+  summary = write_outputs(out_dir, world, inputs, result)
+  return {k: v for k, v in summary.items() if k.startswith(("ate_", "rpe_", "n_"))}
+
+
+def detector_row(model, model_dir: str, dataset):
+  """The online detector (default config, the model's calibrated threshold) over `dataset`
+  -> (its eval row, its `SequenceResult`)."""
   config = default_config()
   config.exclude = int(dataset.exclude) if dataset.exclude > 0 else int(config.exclude)
   det, _ = make_detector(model, config, workdir=model_dir, image_size=dataset.image_size)
   result = process_sequence(det, dataset.frames, dataset.queries, online=True)
   m = evaluate_result(result, dataset, exclude=int(det.config.exclude))
-  return {"method": "detector", **{k: round(float(m[k]), 6) for k in ("r_at_1", "r_at_100p", "ap")},
-          "n_queries": int(m["n_queries"]), "ms_per_query": round(float(m["ms_per_query"]), 4),
-          "threshold": round(float(det.config.threshold), 4), "precision": round(float(m["precision"]), 6),
-          "recall": round(float(m["recall"]), 6)}
+  row = {"method": "detector", **{k: round(float(m[k]), 6) for k in ("r_at_1", "r_at_100p", "ap")},
+         "n_queries": int(m["n_queries"]), "ms_per_query": round(float(m["ms_per_query"]), 4),
+         "threshold": round(float(det.config.threshold), 4), "precision": round(float(m["precision"]), 6),
+         "recall": round(float(m["recall"]), 6)}
+  return row, result

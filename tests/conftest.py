@@ -51,3 +51,15 @@ def tiny_nordland(path, n=40, seed=0):
   np.savez(path, summer=(summer * 255).astype(np.uint8), winter=(winter * 255).astype(np.uint8),
            frame=np.arange(n))
   return str(path)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def shared_compilation_cache(tmp_path_factory):
+  """One XLA compilation cache for the whole run (both xdist workers): the many tiny trainings
+  compile the same programs, and a cache hit skips the compile."""
+  import jax
+  base = tmp_path_factory.getbasetemp()
+  root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+  jax.config.update("jax_compilation_cache_dir", str(root / "xla_cache"))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+  yield

@@ -16,11 +16,16 @@ def test_demo_writes_every_output(tmp_path):
   staged = summary["rows"][1]
   assert "32 pixels high" in staged["verify_skipped"]   # frames this small are not verified, and the row says so
   for name in ("eval.json", "eval_pr.png", "eval_similarity.png", "world_frames.png", "world_gt.png",
-               "model/config.json", "model/train_summary.json"):
+               "model/config.json", "model/train_summary.json", "slam/slam_trajectory.png",
+               "slam/trajectory_optimised.tum", "slam/slam_metrics.json"):
     assert os.path.getsize(os.path.join(workdir, name)) > 0, name
   with open(os.path.join(workdir, "eval.json")) as f:
     written = json.load(f)
   assert [r["method"] for r in written["rows"]] == methods
   assert written["rows"] == summary["rows"]
+  with open(os.path.join(workdir, "slam", "slam_metrics.json")) as f:
+    slam = json.load(f)
+  assert summary["slam"]["ate_rmse_optimised"] == slam["ate_rmse_optimised"]
+  assert slam["n_detected_loops"] == sum(1 for _ in open(os.path.join(workdir, "slam", "loops.csv"))) - 1
   det = summary["rows"][2]
   assert det["threshold"] == 2.5   # no held-out loops in the tiny training world: the config's threshold

@@ -1,6 +1,6 @@
 """Data parallelism on 4 (fake CPU) devices: one autoencoder train step over the train loop's
-`data_mesh()` equals the same step on 1 device, for the plain and the fast model, both as one
-partitioned jit and as the loop's `shard_map` step; ExactIndex
+`data_mesh()` equals the same step on 1 device, for the plain model as one partitioned jit and
+for the fast model as the loop's `shard_map` step; ExactIndex
 search sharded over the 4 devices equals brute force; the LCD_DISTRIBUTED start-up hook.
 
 Each check runs in a subprocess, because the device count is fixed when JAX starts."""
@@ -58,24 +58,23 @@ for impl in ("plain", "fast"):
   mesh = loop.data_mesh()   # what train_and_evaluate uses
   rep, split = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
   b4 = jax.device_put(batch, split)
-  s4, m4 = step(jax.device_put(state, rep), b4, key)
-  dp = loop.make_step(task, module, config, mesh)   # the autoencoder's loss is a mean: shard_map
-  assert dp is not step and task.EXAMPLE_MEAN_LOSS
-  sdp, mdp = dp(jax.device_put(state, rep), b4, key)
   one = jax.devices()[0]
   s1, m1 = step(jax.device_put(state, one), jax.device_put(batch, one), key)
+  # Two compiles per model, not three: the plain model through one partitioned jit (what
+  # GPUs and TPUs run), the fast one through the loop's shard_map step (what CPUs run).
+  if impl == "plain":
+    s4, m4 = step(jax.device_put(state, rep), b4, key)
+  else:
+    dp_step = loop.make_step(task, module, config, mesh)   # the autoencoder's loss is a mean: shard_map
+    assert dp_step is not step and task.EXAMPLE_MEAN_LOSS
+    s4, m4 = dp_step(jax.device_put(state, rep), b4, key)
 
   p4, p1 = jax.device_get(s4.params), jax.device_get(s1.params)
   diff = max(float(np.abs(a - b).max() / (np.abs(b).max() + 1e-12))
              for a, b in zip(jax.tree.leaves(p4), jax.tree.leaves(p1)))
   moved = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(params)))
-  pdp = jax.device_get(sdp.params)
-  diff_dp = max(float(np.abs(a - b).max() / (np.abs(b).max() + 1e-12))
-                for a, b in zip(jax.tree.leaves(pdp), jax.tree.leaves(p1)))
   out[impl] = {"param_rel_diff": diff, "loss4": float(m4["loss"]), "loss1": float(m1["loss"]), "moved": moved,
-               "dp_param_rel_diff": diff_dp, "dp_loss": float(mdp["loss"]),
-               "dp_grad_norm": float(mdp["grad_norm"]), "grad_norm1": float(m1["grad_norm"]),
-               "dp_state_replicated": bool(jax.tree.leaves(sdp.params)[0].sharding.is_fully_replicated),
+               "grad_norm4": float(m4["grad_norm"]), "grad_norm1": float(m1["grad_norm"]),
                "batch_devices": len(b4["image"].sharding.device_set),
                "state_devices": len(jax.tree.leaves(s4.params)[0].sharding.device_set),
                "state_replicated": bool(jax.tree.leaves(s4.params)[0].sharding.is_fully_replicated)}
@@ -88,12 +87,10 @@ def test_one_train_step_on_4_devices_equals_1_device():
   for impl, r in out.items():
     assert r["batch_devices"] == 4 and r["state_devices"] == 4 and r["state_replicated"], (impl, r)
     assert r["moved"] > 0, f"{impl}: the step did not change the parameters"
+    # plain: one partitioned jit; fast: shard_map (each device its 2 images, pmean of the gradients).
     assert abs(r["loss4"] - r["loss1"]) <= 1e-5 * max(1.0, abs(r["loss1"])), (impl, r)
+    assert abs(r["grad_norm4"] - r["grad_norm1"]) <= 1e-4 * r["grad_norm1"], (impl, r)
     assert r["param_rel_diff"] < 1e-5, (impl, r)
-    # shard_map data parallelism (each device its 2 images, pmean of the gradients): the same step.
-    assert abs(r["dp_loss"] - r["loss1"]) <= 1e-5 * max(1.0, abs(r["loss1"])), (impl, r)
-    assert abs(r["dp_grad_norm"] - r["grad_norm1"]) <= 1e-4 * r["grad_norm1"], (impl, r)
-    assert r["dp_param_rel_diff"] < 1e-5 and r["dp_state_replicated"], (impl, r)
 
 
 SEARCH = r"""

@@ -52,9 +52,13 @@ def detect_loops(model, dataset: Dataset, *, workdir: str | None = None, thresho
   det, source = make_detector(model, config, workdir=workdir, threshold=threshold, image_size=dataset.image_size,
                               progress=progress)
   r = process_sequence(det, dataset.frames, progress=progress)
-  loops = [(i, int(r.candidates[i]), float(r.scores[i])) for i in np.nonzero(r.candidates >= 0)[0]]
-  return loops, {"threshold": float(det.config.threshold), "threshold_source": source,
+  return reported_loops(r), {"threshold": float(det.config.threshold), "threshold_source": source,
                  "exclude": int(det.config.exclude), "verify_skipped": det.geometry_skipped}
+
+
+def reported_loops(result) -> list:
+  """[(i, j, score), ...] of a detector's `SequenceResult`."""
+  return [(int(i), int(result.candidates[i]), float(result.scores[i])) for i in np.nonzero(result.candidates >= 0)[0]]
 
 
 def _loops_csv(result: pipeline.SlamResult, true_loops) -> str:
