@@ -7,6 +7,7 @@ import csv
 import json
 import os
 
+import cv2
 import gtsam
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from lcd_jax import geometry, se2
 from lcd_jax.cli import main
 from lcd_jax.data import world
 from lcd_jax.data.odometry import read_odometry, write_planar
+from lcd_jax.data.specs import load_dataset
 from lcd_jax.errors import LcdError
 from lcd_jax.slam import pipeline, posegraph, relpose, trajectory
 from tests.conftest import tiny_ae_config
@@ -187,6 +189,21 @@ def test_lcd_slam_end_to_end_writes_files_whose_numbers_evo_reproduces(tmp_path,
   assert {r["kind"] for r in rows} <= {"pnp", "none"}
   assert m["ate_rmse_optimised"] < 1.5 * m["ate_rmse_odometry"]     # the injected false loops do not wreck it
   assert os.path.getsize(os.path.join(out, "slam_trajectory.png")) > 10_000
+  # An image folder with an odometry file: no depth, so position-only loop edges, and it says so.
+  folder = tmp_path / "frames"
+  folder.mkdir()
+  frames = load_dataset(SLAM_WORLD + ",size=48x128").frames
+  for k, f in enumerate(frames):
+    cv2.imwrite(str(folder / f"{k:04d}.png"), f)
+  odo_file = str(tmp_path / "odo.txt")
+  write_planar(odo_file, world.make_sequence(world.parse_config(SLAM_WORLD)).odometry)
+  out2 = str(tmp_path / "slam_folder")
+  rc = main(["slam", "--workdir", wd, "--dataset", f"folder:{folder}", "--odometry", odo_file, "--out", out2,
+             "--threshold", "-100", "--no-progress"])
+  assert rc == 0 and "no depth" in capsys.readouterr().out
+  m2 = json.load(open(os.path.join(out2, "slam_metrics.json")))
+  assert m2["n_position_only_loops"] == m2["n_loops"] > 0 and "ate_rmse_optimised" not in m2
+  assert {r["kind"] for r in csv.DictReader(open(os.path.join(out2, "loops.csv")))} == {"position"}
   # Bad input: odometry of the wrong length names the file and the fix.
   bad = str(tmp_path / "short.txt")
   write_planar(bad, gt[:100])

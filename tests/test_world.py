@@ -186,4 +186,12 @@ def test_cli_writes_pictures(tmp_path):
   assert summary["stream_frames"] == 300 and summary["n_gt_pairs"] > 0
   pairs = np.load(out / "world_gt_pairs.npz")["pairs"]
   assert len(pairs) == summary["n_gt_pairs"]
+  # What a robot logs: true poses, drifting odometry (files lcd slam reads) and the intrinsics.
+  from lcd_jax.data.odometry import read_odometry
+  seq = world.make_sequence(world.parse_config(f"synthetic:frames=300,size={SIZE},loops=1"))
+  np.testing.assert_allclose(read_odometry(str(out / "world_poses.txt"), 300)[0], seq.poses, atol=1e-5)
+  np.testing.assert_allclose(read_odometry(str(out / "world_odometry.txt"), 300)[0], seq.odometry, atol=1e-5)
+  assert summary["odometry_drift_at_end"] > 0
+  np.testing.assert_allclose(summary["intrinsics_at_zero_pitch"], seq.intrinsics[0],
+                             atol=abs(seq.looks["pitch"][0]) + 1e-6)   # K's cy follows the pitch
   assert main(["world", "--spec", "synthetic:frames=-3", "--out", str(out)]) == 2

@@ -1,8 +1,10 @@
 """Pictures of the procedural world: sample frames and the ground truth over the map.
 
 `draw_world(spec, out)` writes world_frames.png (revisit pairs, a frame with and without
-its moving objects and its label map), world_gt.png (ground-truth matrix and trajectory)
-and world_summary.json; with stream=True every frame is rendered in chunks (bounded
+its moving objects, its label map and its depth), world_gt.png (ground-truth matrix, true
+trajectory and the drifting odometry), world_poses.txt / world_odometry.txt (one
+`x y heading` line per frame, what `lcd slam --odometry` reads) and world_summary.json
+(with the camera's intrinsics); with stream=True every frame is rendered in chunks (bounded
 memory) and the sparse ground truth is written to world_gt_pairs.npz.
 """
 
@@ -20,7 +22,8 @@ LABEL_NAMES = ("sky", "floor", "wall", "dynamic")
 
 def draw_world(spec_text: str, out: str, *, stream: bool = False, chunk: int = 1024, speed_seconds: float = 0.0) -> dict:
   """Writes the world pictures (and optionally a streamed full render) into `out`; returns the summary."""
-  from lcd_jax.data import world
+  from lcd_jax.data import world, world_render
+  from lcd_jax.data.odometry import write_planar
   from lcd_jax.data.specs import parse_spec
   from lcd_jax.errors import require
   from lcd_jax.io_utils import atomic_save_npz, atomic_write_json
@@ -39,7 +42,11 @@ def draw_world(spec_text: str, out: str, *, stream: bool = False, chunk: int = 1
       "n_traversals": int(seq.traversal.max()) + 1, "map_cells": list(seq.world.map_shape),
       "n_objects": seq.world.n_objects, "exclude": cfg.exclude, "gt_gap": cfg.gt_gap,
       "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()},
+      "intrinsics_at_zero_pitch": world_render.intrinsics(*cfg.size, cfg.fov, cfg.vfov, [0.0])[0].tolist(),
+      "odometry_drift_at_end": float(np.hypot(*(seq.odometry[-1, :2] - seq.poses[-1, :2]))),
   }
+  write_planar(os.path.join(out, "world_poses.txt"), seq.poses)
+  write_planar(os.path.join(out, "world_odometry.txt"), seq.odometry)
   _frames_figure(world, seq, pairs, os.path.join(out, "world_frames.png"))
   _gt_figure(seq, pairs, os.path.join(out, "world_gt.png"))
   if stream:
@@ -90,6 +97,7 @@ def _frames_figure(world, seq, pairs, path):
   best = int(np.argmax((labels_c == 3).mean(axis=(1, 2))))
   dyn_i = int(cand[best])
   static_f, static_l = world.render_frames(seq, [dyn_i], dynamic=False)
+  depth = world.render_frames(seq, [dyn_i], with_depth=True)[2][0].astype(np.float32)
   spread = [int(i) for i in np.linspace(0, n - 1, 4).astype(int)]
   pair_frames = world.render_frames(seq, [i for p in revisit for i in p])[0] if revisit else []
   spread_frames = world.render_frames(seq, spread)[0]
@@ -105,6 +113,7 @@ def _frames_figure(world, seq, pairs, path):
   panels.append((static_f[0], "same pose, no moving objects", "gray", 255))
   panels.append((labels_c[best], "labels: sky 0 / floor 1 / wall 2 / dynamic 3", "viridis", 3))
   panels.append((np.abs(frames_c[best].astype(int) - static_f[0].astype(int)), "|difference|", "magma", None))
+  panels.append((depth, f"depth (0 to {depth.max():.0f} units; 0 = no return)", "magma_r", None))
   for i, f in zip(spread, spread_frames):
     panels.append((f, title(i), "gray", 255))
   cols = 2
@@ -149,6 +158,8 @@ def _gt_figure(seq, pairs, path):
   step = max(1, n // 60)
   ax1.quiver(p[::step, 0], p[::step, 1], np.cos(p[::step, 2]), np.sin(p[::step, 2]), np.arange(n)[::step],
              cmap="viridis", angles="xy", scale=40, width=0.004)
+  ax1.plot(seq.odometry[:, 0], seq.odometry[:, 1], c="tab:red", lw=0.6, alpha=0.7, label="odometry (drifts)")
+  ax1.legend(fontsize=7, loc="lower right")
   ax1.set_xlim(0, wm)
   ax1.set_ylim(hm, 0)
   ax1.set_aspect("equal")

@@ -138,13 +138,28 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
   t0, images_since, train_seconds = time.perf_counter(), 0, 0.0
   last = {}
   in_flight = collections.deque()  # metrics of the dispatched steps not yet waited for
-  try:
-    with open(metrics_path, "a") as log:
+  pending = collections.deque()    # log lines waiting for their step to finish (never stalls the loop)
+
+  def write_logs(log, wait: bool) -> None:
+    nonlocal last
+    while pending and (wait or all(x.is_ready() for x in jax.tree.leaves(pending[0][1]))):
+      at, metrics, seconds, images = pending.popleft()
+      last = {"step": at, **{k: float(v) for k, v in jax.device_get(metrics).items()},
+              "learning_rate": float(schedule(at - 1)), "images_per_s": images / max(seconds, 1e-9)}
+      if not np.isfinite(last["loss"]):
+        raise LcdError(f"loss became {last['loss']} at step {at}; lower --config.learning_rate "
+                       f"(now {config.learning_rate}) or check the data")
+      log.write(json.dumps(last) + "\n")
+      log.flush()
+      bar.set_postfix(loss=f"{last['loss']:.4g}")
+
+  with open(metrics_path, "a") as log:
+    try:
       while step < end:
         batch = jax.device_put(task.get_batch(data, config, step), batch_sharding)
         if len(in_flight) == 2:
-          # Two steps in flight at most: batches are still prepared during compute, but the bar follows
-          # the finished steps and a log fetch waits for two steps, not for a queue of log_every.
+          # Two steps in flight at most: batches are still prepared during compute, and the bar
+          # follows the finished steps.
           jax.block_until_ready(in_flight.popleft())
         state, metrics = step_fn(state, batch, step_rng)
         in_flight.append(metrics)
@@ -152,32 +167,28 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
         images_since += int(config.batch_size)
         bar.update(1)
         if step % int(config.log_every) == 0 or step == end:
-          metrics = jax.device_get(metrics)  # fetched only here, so steps stay asynchronous
           dt = time.perf_counter() - t0
           train_seconds += dt
-          last = {"step": step, **{k: float(v) for k, v in metrics.items()},
-                  "learning_rate": float(schedule(step - 1)), "images_per_s": images_since / max(dt, 1e-9)}
-          if not np.isfinite(last["loss"]):
-            raise LcdError(f"loss became {last['loss']} at step {step}; lower --config.learning_rate "
-                           f"(now {config.learning_rate}) or check the data")
-          log.write(json.dumps(last) + "\n")
-          log.flush()
-          bar.set_postfix(loss=f"{last['loss']:.4g}")
+          pending.append((step, metrics, dt, images_since))
           t0, images_since = time.perf_counter(), 0
         if step == int(config.num_steps) and hasattr(task, "after_training"):
           # Parameters fitted once training is done (e.g. whitening maps), in the final checkpoint.
           fitted = task.after_training(module, jax.device_get(state.params), config, data)
           state = state.replace(params=jax.device_put(fitted, replicated))
-        if step % int(config.checkpoint_every) == 0 or step == end:
+        checkpointing = step % int(config.checkpoint_every) == 0 or step == end
+        # Every line up to a checkpoint is written before it, so a resume never lacks one.
+        write_logs(log, wait=checkpointing)
+        if checkpointing:
           checkpoint.save(mngr, step, state)
-  except KeyboardInterrupt:
-    leaves = jax.tree.leaves(state)
-    if step > start and not any(getattr(x, "is_deleted", lambda: False)() for x in leaves):
-      checkpoint.save(mngr, step, state)
-    raise
-  finally:
-    bar.close()
-    mngr.close()
+    except KeyboardInterrupt:
+      leaves = jax.tree.leaves(state)
+      if step > start and not any(getattr(x, "is_deleted", lambda: False)() for x in leaves):
+        write_logs(log, wait=True)
+        checkpoint.save(mngr, step, state)
+      raise
+    finally:
+      bar.close()
+      mngr.close()
 
   summary = {"step": step, "final": last}
   if step >= int(config.num_steps):
