@@ -1,0 +1,119 @@
+"""A real interrupt: `lcd train` (a Siamese run, augmented, on the fast conv path) gets SIGINT
+mid-run, checkpoints, and the same command resumes to parameters bit-equal to an
+uninterrupted run. And a real crash: a process killed (SIGKILL) in the middle of saving its
+checkpoint or its map leaves the previous one loadable."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax
+import numpy as np
+
+import lcd_jax
+from lcd_jax import checkpoint
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+WORLD = "synthetic:frames=240,blocks=2,loops=1,speed=0.5,size=96x96,exclude=20"
+# 96 x 96 inputs and narrow stages: impl="auto" takes the fast conv path.
+OVERRIDES = {
+    "data": WORLD, "model.input_size": "(96, 96)", "model.stages": "((2,), (4,))", "model.lca_dim": "4",
+    "model.head": "embedding", "model.embed_dim": "8", "loss": "triplet", "margin": "0.3", "batch_size": "8",
+    "num_steps": "40", "log_every": "2", "checkpoint_every": "10", "warmup_steps": "2",
+    "augment.brightness": "0.3", "augment.contrast": "0.3", "augment.shift": "2", "augment.gamma": "0.3",
+    "augment.blur": "0.5", "eval.max_pairs": "64",
+}
+
+
+def _train_command(workdir: str) -> list[str]:
+  return ([sys.executable, "-m", "lcd_jax.cli", "train", "--config", os.path.join(REPO, "configs", "siamese.py"),
+           "--workdir", workdir] + [f"--config.{k}={v}" for k, v in OVERRIDES.items()])
+
+
+def _logged_steps(workdir: str) -> list[int]:
+  path = os.path.join(workdir, "metrics.jsonl")
+  if not os.path.exists(path):
+    return []
+  with open(path) as f:
+    return [json.loads(line)["step"] for line in f if line.strip()]
+
+
+def test_sigint_then_resume_is_bit_equal_to_an_uninterrupted_run(tmp_path):
+  from lcd_jax.models.deconvnet import use_fast
+  assert use_fast("auto", ((2,), (4,)), (96, 96))
+  full, split = str(tmp_path / "full"), str(tmp_path / "split")
+  subprocess.run(_train_command(full), cwd=REPO, check=True, capture_output=True, timeout=300)
+  proc = subprocess.Popen(_train_command(split), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  deadline = time.time() + 240
+  while time.time() < deadline and not any(s >= 14 for s in _logged_steps(split)) and proc.poll() is None:
+    time.sleep(0.05)
+  assert proc.poll() is None, "the run finished before it could be interrupted"
+  proc.send_signal(signal.SIGINT)
+  _, err = proc.communicate(timeout=120)
+  assert proc.returncode == 130 and "interrupted" in err, err[-2000:]
+  stopped = checkpoint.latest_step(split)
+  assert 10 <= stopped < 40     # Ctrl-C checkpoints the step it reached (or the run keeps its last one)
+  subprocess.run(_train_command(split), cwd=REPO, check=True, capture_output=True, timeout=300)
+  assert checkpoint.latest_step(split) == 40
+  a, b = lcd_jax.load(full).variables, lcd_jax.load(split).variables
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  steps = _logged_steps(split)
+  assert steps == sorted(set(steps)) and steps[-1] == 40     # no line lost or repeated across the interrupt
+
+
+KILL_MID_SAVE = r"""
+import os, signal, sys
+import numpy as np
+target, path = sys.argv[1], sys.argv[2]
+real_replace = os.replace
+
+def killed(src, dst, *a, **k):
+  # The new file or directory is fully written but not yet renamed into place: die now.
+  os.kill(os.getpid(), signal.SIGKILL)
+
+if target == "checkpoint":
+  import jax.numpy as jnp
+  from lcd_jax import checkpoint
+  mngr = checkpoint.manager(path)
+  checkpoint.save(mngr, 1, {"w": jnp.ones(3)})
+  os.replace = os.rename = killed
+  import pathlib
+  pathlib.Path.rename = pathlib.Path.replace = lambda self, dst: killed(self, dst)
+  checkpoint.save(mngr, 2, {"w": jnp.full(3, 2.0)})
+else:
+  from lcd_jax.detector.mapstore import write_map
+  write_map(path, {"frames": 3}, {"low": np.ones((3, 4), np.float32)})
+  os.replace = killed
+  write_map(path, {"frames": 5}, {"low": np.full((5, 4), 2.0, np.float32)})
+print("not killed")
+"""
+
+
+def _killed_mid_save(target: str, path: str) -> None:
+  proc = subprocess.run([sys.executable, "-c", textwrap.dedent(KILL_MID_SAVE), target, path], cwd=REPO,
+                        capture_output=True, text=True, timeout=120)
+  assert proc.returncode == -signal.SIGKILL, (proc.returncode, proc.stdout, proc.stderr[-2000:])
+
+
+def test_kill_during_a_checkpoint_save_keeps_the_previous_checkpoint(tmp_path):
+  workdir = str(tmp_path / "run")
+  _killed_mid_save("checkpoint", workdir)
+  assert checkpoint.latest_step(workdir) == 1
+  restored = checkpoint.restore_params(workdir, {"w": jax.ShapeDtypeStruct((3,), np.float32)})
+  np.testing.assert_array_equal(np.asarray(restored["w"]), np.ones(3))
+
+
+def test_kill_during_a_map_save_keeps_the_previous_map(tmp_path):
+  from lcd_jax.detector.mapstore import read_map
+  path = str(tmp_path / "map.npz")
+  _killed_mid_save("map", path)
+  header, arrays = read_map(path)
+  assert header["frames"] == 3
+  np.testing.assert_array_equal(arrays["low"], np.ones((3, 4), np.float32))
