@@ -156,6 +156,8 @@ def test_kitti_gt_from_poses(tmp_path):
   np.testing.assert_array_equal(ds.gt, (d <= 3) & (j <= i - 10))
   assert ds.gt[45, 14] and not ds.gt[45, 20] and not ds.gt[20, 15]  # revisit yes; far, or too recent, no
   np.testing.assert_allclose(ds.extras["position"], pos, atol=1e-5)
+  # Planar poses for lcd slam: the ground is KITTI's x-z plane, forward = z, right = x.
+  np.testing.assert_allclose(ds.extras["poses"], np.c_[pos[:, 2], pos[:, 0], np.zeros(60)], atol=1e-5)
   # DIR pointing at the sequence folder itself finds ../../poses/05.txt; seq=5 means 05.
   ds2 = load_dataset(f"kitti:{tmp_path / 'kitti' / 'sequences' / '05'},radius=3,exclude=10")
   np.testing.assert_array_equal(ds2.gt, ds.gt)
