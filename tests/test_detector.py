@@ -42,8 +42,9 @@ def basis(dim, i, mix=None, w=0.0):
 
 
 def make(encoder, **overrides):
-  cfg = {"mode": "two_tier", "exclude": 3, "alpha": 0.8, "beta": 0.5, "gamma": 0.9, "consistency": 1, "top_k": 4,
-         "range_margin": 0, "center": "none"}
+  # Seed 001's pipeline with Data(H) on the high-dim maps: the tests build high and low features apart.
+  cfg = {"mode": "two_tier", "data_h": "high", "exclude": 3, "alpha": 0.8, "beta": 0.5, "gamma": 0.9,
+         "consistency": 1, "top_k": 4, "range_margin": 0, "center": "none"}
   cfg.update(overrides)
   return LoopDetector(cfg, encoder)
 

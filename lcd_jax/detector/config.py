@@ -22,17 +22,19 @@ def default_config() -> ml_collections.ConfigDict:
   c.verify_top_k = 5
   c.verify_weight = 2.0
   c.threshold = 2.5            # z-units; `lcd detect` uses the model's calibrated one (detector_calibration.json)
-  c.alpha = 0.3                # Data(H): a key frame whose high-dim similarity >= alpha opens its frame range
+  c.alpha = 0.0                # Data(H): a key frame whose Data(H) similarity >= alpha opens its frame range
   c.beta = 0.6                 # key frames: a frame whose similarity to the reference frame < beta is a new key frame
   c.gamma = 0.4                # Data(L): a frame of an open range with low-dim similarity >= gamma is a loop
                                # (whitened models, model.whiten=pairs, score true revisits lower: ~0.2 suits
                                # them, e.g. Nordland R@1 0.138 vs 0.037 at 0.4; experiments/README.md)
   c.exclude = 50               # exclusion window: query i may match only frames j <= i - exclude
-  c.top_k = 4                  # key frames fetched from Data(H) per query (those >= alpha open ranges)
+  c.top_k = 16                 # key frames fetched from Data(H) per query (those >= alpha open ranges)
   c.range_margin = 2           # frames added on both sides of a key frame's range
   c.consistency = 2            # two_tier / single: report a loop once k consecutive queries agree (1 = off)
   c.consistency_tol = 4        # frames: consecutive matches agree when |j_t - j_(t-1)| <= tol
-  c.data_h = "high"            # features of Data(H): high (pre-bottleneck maps, seed 001) | low (ablation)
+  c.data_h = "low"             # features of Data(H): low (the metric-trained descriptor: two_tier then matches
+                               # single-stage search on worlds 1 and 4, 35% cheaper) | high (pre-bottleneck
+                               # maps, seed 001: R@1 0.447 vs 0.567 on world 1; experiments/2026-12-16_map_correction.md)
   c.keyframe_feature = "low"   # descriptor compared with beta: low | high
   c.center = "mean"            # mean: centre features on a mean feature (calibrate() or warm-up) | none
   c.center_frames = 50         # warm-up frames that give the mean when calibrate() was not called
