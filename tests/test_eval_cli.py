@@ -141,6 +141,26 @@ def test_cli_workdir_loads_the_model(loop_spec, tmp_path, monkeypatch, capsys):
   assert rc == 0 and "model" in capsys.readouterr().out
 
 
+def test_cli_workdir_on_a_real_trained_model_recomputes(loop_spec, tmp_path):
+  """`lcd eval --workdir` on a real `lcd train` workdir: the written row equals the metrics
+  recomputed here from the loaded model's similarity matrix and the ground truth."""
+  import lcd_jax
+  from lcd_jax.train.loop import train_and_evaluate
+  from tests.conftest import tiny_ae_config
+  wd = str(tmp_path / "ae")
+  train_and_evaluate(tiny_ae_config(loop_spec, num_steps=2), wd, progress=False)
+  out = tmp_path / "m.json"
+  assert main(["eval", "--dataset", loop_spec, "--workdir", wd, "--json", str(out), "--timing-queries", "2"]) == 0
+  row = json.loads(out.read_text())["rows"][0]
+  ds = load_dataset(loop_spec)
+  model = lcd_jax.load(wd)
+  z = model.describe(ds.frames)
+  m = P.evaluate_similarity(np.asarray(model.similarity(z, z)), ds)
+  for key in ("r_at_1", "r_at_100p", "ap"):
+    assert row[key] == pytest.approx(m[key], abs=1e-6), key
+  assert row["n_queries"] == m["n_queries"] == 24
+
+
 def test_cli_errors_are_one_line(tmp_path, loop_spec, capsys):
   assert main(["eval", "--dataset", f"npz:{tmp_path}/missing.npz"]) == 2
   err = capsys.readouterr().err.strip()
