@@ -96,7 +96,7 @@ class Encoder(nn.Module):
   def __call__(self, x_BxHxWx1: jax.Array, tile: int | None = None, maps: bool = True):
     """tile: the fast path's batch tile for this call (default `self.tile`; the same function).
     maps=False: only "pre_lca" and "code" in the intermediates (the fast path then encodes a batch
-    of several tiles through `fast_conv.encode_last_pool`, 7% faster)."""
+    of several tiles through `fast_conv.encode_last_pool`: 7.4 vs 6.2x PyTorch's encode, 2026-12-16)."""
     act = activation_fn(self.activation)
     tile = tile or self.tile
     fast = use_fast(self.impl, self.stages, x_BxHxWx1.shape[1:3])
@@ -138,7 +138,8 @@ class Encoder(nn.Module):
 class Decoder(nn.Module):
   """LCA decoder, then unpool + transposed convs mirroring the encoder.
 
-  switches: the encoder's NHWC "switches", or (fast path, same tile) its "switch_tiles"."""
+  switches: the encoder's NHWC "switches"; switch_tiles: the fast encoder's "switch_tiles" (the
+  same switches in its per-tile layout, same tile), which the fast decoder reads directly."""
   stages: Sequence[Sequence[int]] = ((2, 3), (5, 8), (5,))
   plane_hw: tuple[int, int] = (12, 42)
   out_channels: int = 1
@@ -147,7 +148,7 @@ class Decoder(nn.Module):
   tile: int = 16
 
   @nn.compact
-  def __call__(self, code_BxCxK: jax.Array, switches: Sequence[jax.Array]):
+  def __call__(self, code_BxCxK: jax.Array, switches: Sequence[jax.Array], switch_tiles=None):
     act = activation_fn(self.activation)
     inter = {}
     b, c, _ = code_BxCxK.shape
@@ -159,15 +160,15 @@ class Decoder(nn.Module):
     # in_widths[k] is the input width of encoder conv k (0-based): the target of its mirror.
     conv_index = sum(len(s) for s in self.stages)
     factor = 2 ** len(self.stages)
-    # Encoder switch_tiles (5-D) come only from the fast encoder: take them the fast way too.
-    if switches[0].ndim == 5 or use_fast(self.impl, self.stages, (h * factor, w * factor)):
+    if switch_tiles is not None or use_fast(self.impl, self.stages, (h * factor, w * factor)):
       deconvs, cur = [], c
       for k in reversed(range(conv_index)):
         deconvs.append(ConvParams(in_widths[k], cur, name=f"deconv{len(deconvs) + 1}")())
         cur = in_widths[k]
       fn = functools.partial(fast_conv.decoder_tile, deconvs, self.stages, self.activation)
-      if switches[0].ndim == 5:   # the encoder's "switch_tiles" (n_tiles, C, h, w, tile)
-        maps, _ = fast_conv.tiled(lambda x_b, t: fn((x_b, None), t), self.tile, x, {"switches": tuple(switches)})
+      if switch_tiles is not None:   # (n_tiles, C, h, w, tile) each
+        maps, _ = fast_conv.tiled(lambda x_b, t: fn((x_b, None), t), self.tile, x,
+                                  {"switches": tuple(switch_tiles)})
       else:                       # NHWC switches, as the plain encoder returns them
         maps, _ = fast_conv.tiled(lambda a_b, _: fn(a_b, {}), self.tile, (x, tuple(switches)))
       inter.update(maps)
@@ -206,7 +207,7 @@ class DeconvNetAE(nn.Module):
 
   def __call__(self, x_BxHxWx1: jax.Array):
     code, enc = self.encoder(x_BxHxWx1)
-    logits, dec = self.decoder(code, enc.get("switch_tiles", enc["switches"]))
+    logits, dec = self.decoder(code, enc["switches"], switch_tiles=enc.get("switch_tiles"))
     return nn.sigmoid(logits), {**enc, **dec, "reconstruction": nn.sigmoid(logits)}
 
   def features(self, x_BxHxWx1: jax.Array) -> dict:
