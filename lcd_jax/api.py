@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lcd_jax import checkpoint
+from lcd_jax.batching import batched
 from lcd_jax.config_utils import from_json
 from lcd_jax.data import images as image_io
 from lcd_jax.errors import LcdError, require
@@ -67,21 +68,6 @@ def data_parallel(fn, mesh: jax.sharding.Mesh | None = None):
   return jax.jit(run, static_argnums=0)
 
 
-def _batched(fn, images: np.ndarray, batch_size: int):
-  """Runs fn over fixed-size batches (the last one padded) so it compiles once."""
-  n = len(images)
-  require(n > 0, "no images to encode (empty sequence)")
-  outs = []
-  for start in range(0, n, batch_size):
-    chunk = images[start:start + batch_size]
-    pad = batch_size - len(chunk) if n > batch_size else 0
-    if pad:
-      chunk = np.concatenate([chunk, np.zeros((pad,) + chunk.shape[1:], chunk.dtype)])
-    out = jax.device_get(fn(chunk))
-    outs.append(jax.tree.map(lambda a: a[:len(a) - pad] if pad else a, out))
-  return jax.tree.map(lambda *a: np.concatenate(a), *outs)
-
-
 @dataclasses.dataclass(frozen=True)
 class Model:
   """A trained model: config, Linen module and variables, with numpy helpers."""
@@ -101,10 +87,10 @@ class Model:
     return image_io.resize(images, self.input_size)
 
   def describe(self, images, batch_size: int = 256) -> np.ndarray:
-    return _batched(lambda x: encode_jit(self.module, self.variables, x), self._prepare(images), batch_size)
+    return batched(lambda x: encode_jit(self.module, self.variables, x), self._prepare(images), batch_size)
 
   def features(self, images, batch_size: int = 256) -> dict:
-    return _batched(lambda x: features_jit(self.module, self.variables, x), self._prepare(images), batch_size)
+    return batched(lambda x: features_jit(self.module, self.variables, x), self._prepare(images), batch_size)
 
   def similarity(self, za, zb, block: int = 2048) -> np.ndarray:
     """(Na, Nb) similarity, computed in blocks of `block` rows."""

@@ -8,6 +8,7 @@ import jax
 import numpy as np
 
 from lcd_jax import api
+from lcd_jax.batching import batched
 from lcd_jax.data import images as image_io
 from lcd_jax.errors import LcdError, require
 from lcd_jax.index import to_host
@@ -72,15 +73,5 @@ class FeatureEncoder:
   def many(self, images_NxHxW: np.ndarray, batch_size: int = 128) -> tuple[np.ndarray, np.ndarray]:
     """(low_NxD, high_NxF), in fixed-size batches (the last padded) so it compiles once."""
     images = image_io.resize(np.asarray(images_NxHxW, np.uint8), self.input_size)
-    n = len(images)
-    require(n > 0, "no frames to encode (empty sequence)")
-    lows, highs = [], []
-    for a in range(0, n, batch_size):
-      chunk = images[a:a + batch_size]
-      pad = batch_size - len(chunk) if n > batch_size else 0
-      if pad:
-        chunk = np.concatenate([chunk, np.zeros((pad,) + chunk.shape[1:], chunk.dtype)])
-      out = jax.device_get(self._fn(chunk))
-      lows.append(np.asarray(out["low"][:len(chunk) - pad], np.float32))
-      highs.append(np.asarray(out["high"][:len(chunk) - pad], np.float32))
-    return np.concatenate(lows), np.concatenate(highs)
+    out = batched(self._fn, images, batch_size, what="frames")
+    return np.asarray(out["low"], np.float32), np.asarray(out["high"], np.float32)

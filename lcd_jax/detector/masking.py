@@ -24,6 +24,7 @@ import dataclasses
 import cv2
 import numpy as np
 
+from lcd_jax.batching import batched
 from lcd_jax.errors import LcdError, require
 
 FILLS = ("mean", "inpaint")
@@ -195,17 +196,12 @@ class SegmenterMasker:
     n, h, w = images_NxHxW.shape
     x = image_io.resize(images_NxHxW, self._size)
     out = np.zeros((n, h, w), bool)
-    for a in range(0, n, batch_size):
-      chunk = x[a:a + batch_size]
-      pad = batch_size - len(chunk) if n > batch_size else 0
-      if pad:  # fixed batch shape: one compile
-        chunk = np.concatenate([chunk, np.zeros((pad,) + chunk.shape[1:], chunk.dtype)])
-      lab = np.asarray(self._fn(self.model.variables, chunk))[:len(chunk) - pad]
-      for k, m in enumerate(lab == self.dynamic_class):
-        m = m.astype(np.uint8)
-        if self.dilate > 0 and m.any():
-          m = cv2.dilate(m, np.ones((2 * self.dilate + 1,) * 2, np.uint8))
-        out[a + k] = cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST) > 0 if m.shape != (h, w) else m > 0
+    labels = batched(lambda chunk: self._fn(self.model.variables, chunk), x, batch_size, what="frames")
+    for k, m in enumerate(np.asarray(labels) == self.dynamic_class):
+      m = m.astype(np.uint8)
+      if self.dilate > 0 and m.any():
+        m = cv2.dilate(m, np.ones((2 * self.dilate + 1,) * 2, np.uint8))
+      out[k] = cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST) > 0 if m.shape != (h, w) else m > 0
     return out
 
   def __call__(self, image_HxW: np.ndarray) -> np.ndarray:

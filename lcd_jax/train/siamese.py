@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lcd_jax import losses, models
+from lcd_jax.batching import batched
 from lcd_jax.data import images as image_io
 from lcd_jax.data import mixture
 from lcd_jax.data import pairs as pair_data
@@ -273,12 +274,11 @@ def after_training(module, params, config, data):
   the training pool's positive pairs, as `describe` sees those images (test-time shifts included)."""
   if str(config.model.get("whiten", "none")) == "none":
     return params
-  from lcd_jax.api import _batched
   from lcd_jax.models import whitening
   rel = data["relation"]
   fn = jax.jit(lambda v, x: module.apply(v, to_model_input(x), method="eval_parts"))
   variables = {"params": params}
-  parts = _batched(lambda x: fn(variables, x), rel.images, int(config.eval.batch_size))
+  parts = batched(lambda x: fn(variables, x), rel.images, int(config.eval.batch_size))
   fitted = dict(params)
   for name, x in parts.items():
     fitted[f"{whitening.PREFIX}{name}"] = whitening.fit(x, rel.positives, float(config.model.whiten_shrink))
