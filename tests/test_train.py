@@ -17,10 +17,12 @@ from lcd_jax.train.state import TrainState, make_optimizer
 from lcd_jax.train.step import train_step
 from tests.conftest import tiny_ae_config
 
-# Golden values of one step on fixed fake data (seed 0). If a deliberate change to
-# the model, initialisers, loss or optimiser moves them, re-run this test, check
-# that the new loss is still plausible (~0.08 for these inputs), and paste the
-# printed values here; an unexplained change is a regression.
+# Golden values of one step on fixed fake data (seed 0), checked against an independent
+# implementation: the PyTorch copy of the autoencoder that `lcd bench` times gives the same loss
+# and gradient norm from the same parameters (test_golden_values_match_the_pytorch_reference, run
+# where the bench extra is installed). If a deliberate change to the model, initialisers, loss or
+# optimiser moves them, re-run both tests and paste the printed values here; an unexplained change
+# is a regression.
 GOLDEN_LOSS = 0.08087500929832458
 GOLDEN_GRAD_NORM = 0.03329218178987503
 
@@ -29,12 +31,31 @@ def _one_step(config):
   module = autoencoder.build_model(config)
   params = autoencoder.init_params(module, jax.random.key(0), config)
   state = TrainState.create(apply_fn=module.apply, params=params, tx=make_optimizer(config))
-  x = (np.arange(4 * 32 * 64).reshape(4, 32, 64) * 37 % 251).astype(np.uint8)
+  x = _GOLDEN_X
   step = jax.jit(chex.assert_max_traces(lambda s, b, r: train_step(s, b, r, loss_fn=autoencoder.loss_fn(module, config)),
                                         n=1))
   state, metrics = step(state, {"image": x}, jax.random.key(1))
   state, metrics2 = step(state, {"image": x}, jax.random.key(1))  # same shapes: must not retrace
   return metrics, metrics2
+
+
+_GOLDEN_X = (np.arange(4 * 32 * 64).reshape(4, 32, 64) * 37 % 251).astype(np.uint8)
+
+
+def test_golden_values_match_the_pytorch_reference(tiny_npz):
+  torch = pytest.importorskip("torch", reason="optional extra lcd_jax[bench] not installed")
+  from lcd_jax.bench import torch_reference
+  config = tiny_ae_config(tiny_npz)
+  module = autoencoder.build_model(config)
+  params = jax.device_get(autoencoder.init_params(module, jax.random.key(0), config))
+  ref = torch_reference.build(params, module.stages, tuple(module.input_size), module.activation)
+  x = torch.from_numpy((_GOLDEN_X.astype(np.float32) / 255.0)[:, None].copy())
+  loss = torch.mean((ref(x) - x) ** 2)
+  loss.backward()
+  grad_norm = torch.sqrt(sum((p.grad ** 2).sum() for p in ref.parameters()))
+  print(f"torch loss {loss.item()!r} grad norm {grad_norm.item()!r}")
+  np.testing.assert_allclose(loss.item(), GOLDEN_LOSS, rtol=1e-5)
+  np.testing.assert_allclose(grad_norm.item(), GOLDEN_GRAD_NORM, rtol=1e-4)
 
 
 def test_one_step_matches_golden_values(tiny_npz):
