@@ -31,6 +31,12 @@ OVERRIDES = {
 }
 
 
+def _cache_env(tmp_path) -> dict:
+  """The three runs share one XLA compilation cache: the second and third load the first's programs."""
+  return {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla_cache"),
+          "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.2"}
+
+
 def _train_command(workdir: str) -> list[str]:
   return ([sys.executable, "-m", "lcd_jax.cli", "train", "--config", os.path.join(REPO, "configs", "siamese.py"),
            "--workdir", workdir] + [f"--config.{k}={v}" for k, v in OVERRIDES.items()])
@@ -48,8 +54,10 @@ def test_sigint_then_resume_is_bit_equal_to_an_uninterrupted_run(tmp_path):
   from lcd_jax.models.deconvnet import use_fast
   assert use_fast("auto", ((2,), (4,)), (96, 96))
   full, split = str(tmp_path / "full"), str(tmp_path / "split")
-  subprocess.run(_train_command(full), cwd=REPO, check=True, capture_output=True, timeout=300)
-  proc = subprocess.Popen(_train_command(split), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  env = _cache_env(tmp_path)
+  subprocess.run(_train_command(full), cwd=REPO, env=env, check=True, capture_output=True, timeout=300)
+  proc = subprocess.Popen(_train_command(split), cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True)
   deadline = time.time() + 240
   while time.time() < deadline and not any(s >= 14 for s in _logged_steps(split)) and proc.poll() is None:
     time.sleep(0.05)
@@ -59,7 +67,7 @@ def test_sigint_then_resume_is_bit_equal_to_an_uninterrupted_run(tmp_path):
   assert proc.returncode == 130 and "interrupted" in err, err[-2000:]
   stopped = checkpoint.latest_step(split)
   assert 10 <= stopped < 40     # Ctrl-C checkpoints the step it reached (or the run keeps its last one)
-  subprocess.run(_train_command(split), cwd=REPO, check=True, capture_output=True, timeout=300)
+  subprocess.run(_train_command(split), cwd=REPO, env=env, check=True, capture_output=True, timeout=300)
   assert checkpoint.latest_step(split) == 40
   a, b = lcd_jax.load(full).variables, lcd_jax.load(split).variables
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
