@@ -42,37 +42,44 @@ from lcd_jax.train.step import jit_train_step
 assert jax.device_count() == 4, jax.devices()
 config = load_config("configs/deconvnet_ae.py", {"model.input_size": (16, 40), "model.lca_dim": 6, "batch_size": 8})
 task = tasks.get(config.task)
-out = {}
-for impl in ("plain", "fast"):
-  module = task.build_model(config).clone(impl=impl, tile=1)   # tile 1: 8 tiles, 2 per device
-  shapes = jax.eval_shape(module.init, jax.random.key(0), jnp.zeros((1, 16, 40, 1)))["params"]
-  rng = np.random.default_rng(0)   # numpy weights: a jitted threefry init takes ~20 s here
-  params = jax.tree.map(lambda a: rng.standard_normal(a.shape).astype(np.float32) * 0.3, shapes)
-  state = TrainState.create(apply_fn=module.apply, params=params, tx=make_optimizer(config))
-  state = jax.tree.map(np.asarray, state)   # host copy: the step donates what it is given
-  images = rng.integers(0, 256, (64, 16, 40), dtype=np.uint8)
-  batch = task.get_batch({"images": images}, config, 0)
-  step = jit_train_step(task.loss_fn(module, config))
-  key = jax.random.key(0)
+rng = np.random.default_rng(0)   # numpy weights: a jitted threefry init takes ~20 s here
+images = rng.integers(0, 256, (64, 16, 40), dtype=np.uint8)
+batch = task.get_batch({"images": images}, config, 0)
+key = jax.random.key(0)
+mesh = loop.data_mesh()   # what train_and_evaluate uses
+rep, split = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+b4 = jax.device_put(batch, split)
+one = jax.devices()[0]
 
-  mesh = loop.data_mesh()   # what train_and_evaluate uses
-  rep, split = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
-  b4 = jax.device_put(batch, split)
-  one = jax.devices()[0]
-  s1, m1 = step(jax.device_put(state, one), jax.device_put(batch, one), key)
-  # Two compiles per model, not three: the plain model through one partitioned jit (what
-  # GPUs and TPUs run), the fast one through the loop's shard_map step (what CPUs run).
+
+def setup(impl):
+  module = task.build_model(config).clone(impl=impl, tile=1)   # tile 1: 8 tiles, 2 per device
+  return module, jit_train_step(task.loss_fn(module, config))
+
+
+# The reference: the plain model's step on 1 device (the fast model's equals it: test_fast_encoder).
+module, step = setup("plain")
+shapes = jax.eval_shape(module.init, jax.random.key(0), jnp.zeros((1, 16, 40, 1)))["params"]
+params = jax.tree.map(lambda a: rng.standard_normal(a.shape).astype(np.float32) * 0.3, shapes)
+state = TrainState.create(apply_fn=module.apply, params=params, tx=make_optimizer(config))
+state = jax.tree.map(np.asarray, state)   # host copy: the step donates what it is given
+s1, m1 = step(jax.device_put(state, one), jax.device_put(batch, one), key)
+p1 = jax.device_get(s1.params)
+out = {}
+# On 4 devices: the plain model through one partitioned jit (what GPUs and TPUs run), the fast one
+# through the loop's shard_map step (what CPUs run).
+for impl in ("plain", "fast"):
+  module, step = setup(impl)
   if impl == "plain":
     s4, m4 = step(jax.device_put(state, rep), b4, key)
   else:
     dp_step = loop.make_step(task, module, config, mesh)   # the autoencoder's loss is a mean: shard_map
     assert dp_step is not step and task.EXAMPLE_MEAN_LOSS
     s4, m4 = dp_step(jax.device_put(state, rep), b4, key)
-
-  p4, p1 = jax.device_get(s4.params), jax.device_get(s1.params)
+  p4 = jax.device_get(s4.params)
   diff = max(float(np.abs(a - b).max() / (np.abs(b).max() + 1e-12))
              for a, b in zip(jax.tree.leaves(p4), jax.tree.leaves(p1)))
-  moved = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(params)))
+  moved = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(p4), jax.tree.leaves(params)))
   out[impl] = {"param_rel_diff": diff, "loss4": float(m4["loss"]), "loss1": float(m1["loss"]), "moved": moved,
                "grad_norm4": float(m4["grad_norm"]), "grad_norm1": float(m1["grad_norm"]),
                "batch_devices": len(b4["image"].sharding.device_set),
