@@ -39,6 +39,16 @@ def test_fit_whitens_the_within_pair_covariance():
   assert before < 0.2 and after > 0.9
 
 
+def test_within_pair_covariance_equals_the_pair_differences():
+  """The Laplacian form equals the direct mean of (x_u - x_v)(x_u - x_v)^T, also when images
+  belong to many pairs and a pair repeats."""
+  rng = np.random.default_rng(1)
+  x = rng.standard_normal((30, 5))
+  pairs = np.concatenate([rng.integers(0, 30, (80, 2)), [[3, 7], [3, 7], [7, 3]]])
+  diff = x[pairs[:, 0]] - x[pairs[:, 1]]
+  np.testing.assert_allclose(whitening.within_pair_covariance(x, pairs), diff.T @ diff / len(diff), atol=1e-12)
+
+
 def test_fit_rejects_bad_input():
   with pytest.raises(LcdError, match="no positive pairs"):
     whitening.fit(np.zeros((4, 3)), np.zeros((0, 2), int))

@@ -22,6 +22,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse
 
 from lcd_jax.errors import require
 
@@ -47,12 +48,22 @@ def fit(x_NxD: np.ndarray, pairs_Px2: np.ndarray, shrink: float = 1.0) -> dict:
   require(x.ndim == 2 and len(x) >= 2, f"whitening: expected (N >= 2, D) descriptors, got shape {x.shape}")
   require(len(pairs) > 0, "whitening: no positive pairs to fit on; train on data with loop closures")
   require(shrink > 0, f"whitening shrink={shrink}: must be > 0 (it keeps the map well conditioned)")
-  diff = x[pairs[:, 0]] - x[pairs[:, 1]]
-  c_w = diff.T @ diff / len(diff)
+  c_w = within_pair_covariance(x, pairs)
   lam, u = np.linalg.eigh(c_w)
   lam = np.maximum(lam, 0.0)
   lam = lam + float(shrink) * max(float(lam.mean()), 1e-12)
   return {"mean": x.mean(0).astype(np.float32), "proj": (u / np.sqrt(lam)).astype(np.float32)}
+
+
+def within_pair_covariance(x_NxD: np.ndarray, pairs_Px2: np.ndarray) -> np.ndarray:
+  """mean over pairs of (x_u - x_v)(x_u - x_v)^T, as X^T L X / P with L the pair graph's Laplacian:
+  N x D x D work instead of P x D x D (the demo's 31,400 pairs of 4,800 HOG descriptors: 6.5x less)."""
+  n = len(x_NxD)
+  u, v = pairs_Px2[:, 0], pairs_Px2[:, 1]
+  adjacency = scipy.sparse.coo_matrix((np.ones(len(u)), (u, v)), shape=(n, n)).tocsr()
+  degree = np.bincount(u, minlength=n) + np.bincount(v, minlength=n)
+  laplacian = scipy.sparse.diags(degree.astype(np.float64)) - adjacency - adjacency.T
+  return x_NxD.T @ (laplacian @ x_NxD) / len(pairs_Px2)
 
 
 def is_fitted_param(path) -> bool:
