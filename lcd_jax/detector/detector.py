@@ -11,7 +11,9 @@ in standard deviations of the query's own row, so one threshold suits every mode
 
 Seed 001's two-tier pipeline (`mode = "two_tier"`), per frame (`add`): mask dynamic
 objects and fill them, encode to a low-dimensional descriptor (Data(L), every frame)
-and high-dimensional pre-bottleneck maps (Data(H), key frames only), then
+and a key-frame feature (Data(H), key frames only: by default the same metric-trained
+descriptor, `data_h = "low"`; seed 001's high-dimensional pre-bottleneck maps with
+`data_h = "high"`), then
 
 1. Data(H): search the key frames older than the exclusion window; every key
    frame with similarity >= alpha opens its frame range (the frames it stands
@@ -304,7 +306,7 @@ class LoopDetector:
       mu_low, mu_high = self._mu
       low, high = low - mu_low, high - mu_high
       low, high = low / max(float(np.linalg.norm(low)), 1e-8), high / max(float(np.linalg.norm(high)), 1e-8)
-    # data_h = low (an ablation): Data(H) holds the key frames' low-dimensional descriptors.
+    # data_h = low (the default): Data(H) holds the key frames' low-dimensional descriptors.
     return (low, low) if self._p.data_h == "low" else (low, high)
 
   def _finish_warmup(self) -> None:
