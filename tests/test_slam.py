@@ -186,7 +186,7 @@ def test_lcd_slam_end_to_end_writes_files_whose_numbers_evo_reproduces(tmp_path,
   assert m["ate_rmse_odometry"] == pytest.approx(trajectory.ape_rmse(odo, gt), rel=1e-4)
   rows = list(csv.DictReader(open(os.path.join(out, "loops.csv"))))
   assert len(rows) == m["n_detected_loops"] + m["n_injected_loops"] and m["n_injected_loops"] >= 1
-  assert {r["kind"] for r in rows} <= {"pnp", "none"}
+  assert {r["kind"] for r in rows} <= {"pnp", "position"}    # unposed loops become position-only edges
   assert m["ate_rmse_optimised"] < 1.5 * m["ate_rmse_odometry"]     # the injected false loops do not wreck it
   assert os.path.getsize(os.path.join(out, "slam_trajectory.png")) > 10_000
   # An image folder with an odometry file: no depth, so position-only loop edges, and it says so.

@@ -29,7 +29,10 @@ def add_arguments(p):
   p.add_argument("--false-loops", type=float, default=0.0, metavar="F",
                  help="robustness test: add F x (detected loops) wrong loop edges between random far-apart frames")
   p.add_argument("--proximity-sigma", type=float, default=1.0,
-                 help="loops without depth: how far apart the two poses may be (dataset units)")
+                 help="position-only loop edges (no depth, or no PnP pose): how far apart the two poses may "
+                      "be (dataset units)")
+  p.add_argument("--unposed", choices=("position", "none"), default="position",
+                 help="loops PnP cannot pose (too few inliers): a position-only edge, or dropped")
   p.add_argument("--radius", type=float, default=1.0,
                  help="with ground-truth poses: a loop edge is true when its frames are this close")
   p.add_argument("--seed", type=int, default=0, help="seed of the injected false loops")
@@ -58,7 +61,7 @@ def run(args) -> int:
   progress = not args.no_progress
   loops, facts = detect_loops(model, dataset, workdir=args.workdir, threshold=args.threshold, progress=progress)
   params = pipeline.SlamParams(graph=posegraph.GraphParams(robust=args.robust),
-                               proximity_sigma=args.proximity_sigma)
+                               proximity_sigma=args.proximity_sigma, unposed=args.unposed)
   result = pipeline.correct_map(inputs, loops, params, false_loops=args.false_loops, exclude=facts["exclude"],
                                 seed=args.seed, progress=progress)
   if inputs.depth is None:

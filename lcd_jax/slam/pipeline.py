@@ -2,8 +2,8 @@
 
 `SlamInput` is what a robot logs (frames, odometry, and where it has them depth,
 intrinsics, ground truth). `correct_map(inputs, loops)` measures each loop's relative
-pose from its images (PnP with depth; without depth a loop says only "the same place":
-a position-only edge of `proximity_sigma`), runs the graph online with iSAM2 (robust loop
+pose from its images (PnP with depth; without depth, or where PnP finds too few inliers, a
+loop says only "the same place": a position-only edge of `proximity_sigma`), runs the graph online with iSAM2 (robust loop
 edges) and, for comparison, solves the same edges by plain least squares. With ground
 truth it scores all three trajectories with evo (PROTOCOL.md's trajectory section).
 """
@@ -53,6 +53,11 @@ class SlamParams:
   geometric: geometry.GeometricParams = geometry.GeometricParams()
   proximity_sigma: float = 1.0         # position-only edges (no depth): how far apart "the same place" can be
   loop_iterations: int = 3             # extra iSAM2 iterations after a loop edge (it moves many poses)
+  unposed: str = "position"            # loops PnP cannot pose: position (a position-only edge; world 4's ATE
+                                       # 6.66 -> 0.58, world 1's 0.136 -> 0.127) | none (dropped)
+
+  def __post_init__(self):
+    require(self.unposed in ("position", "none"), f"slam: unposed={self.unposed!r}; use position or none")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,7 +65,8 @@ class LoopRecord:
   i: int
   j: int
   score: float
-  kind: str            # "pnp" (relative pose from the images), "position" (no depth), "none" (rejected)
+  kind: str            # "pnp" (relative pose from the images), "position" (no depth or no PnP pose: a
+                       # position-only edge), "none" (no pose, dropped: unposed = "none")
   inliers: int
   reason: str = ""
   injected: bool = False
@@ -91,7 +97,13 @@ def loop_edges(inputs: SlamInput, loops, params: SlamParams = SlamParams(), prog
                               params.pnp)
     if r.ok:
       edges.append(posegraph.LoopEdge(i, j, r.pose, r.sigma))
-    records.append(LoopRecord(i, j, float(score), "pnp" if r.ok else "none", r.inliers, r.reason))
+      records.append(LoopRecord(i, j, float(score), "pnp", r.inliers))
+    elif params.unposed == "position":
+      sigma = np.array([params.proximity_sigma, params.proximity_sigma, FREE_HEADING_SIGMA])
+      edges.append(posegraph.LoopEdge(i, j, np.zeros(3), sigma))
+      records.append(LoopRecord(i, j, float(score), "position", r.inliers, f"no PnP pose ({r.reason}): position-only edge"))
+    else:
+      records.append(LoopRecord(i, j, float(score), "none", r.inliers, r.reason))
   return records, edges
 
 
