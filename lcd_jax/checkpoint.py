@@ -7,7 +7,10 @@ checkpoint intact.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import threading
 
 import jax
 import orbax.checkpoint as ocp
@@ -25,9 +28,28 @@ def manager(workdir: str, max_to_keep: int = 2) -> ocp.CheckpointManager:
   return ocp.CheckpointManager(_directory(workdir), options=options)
 
 
+@contextlib.contextmanager
+def _ctrl_c_deferred():
+  """Ctrl-C during the block is raised when it ends: an interrupted orbax save leaves a temporary
+  directory that a second save of the same step cannot remove."""
+  if threading.current_thread() is not threading.main_thread():
+    yield
+    return
+  received = []
+  previous = signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
+  try:
+    yield
+  finally:
+    signal.signal(signal.SIGINT, previous)
+  if received:
+    raise KeyboardInterrupt
+
+
 def save(mngr: ocp.CheckpointManager, step: int, state) -> None:
-  mngr.save(int(step), args=ocp.args.StandardSave(state), force=True)
-  mngr.wait_until_finished()
+  """Saves `step` and waits for it; a Ctrl-C meanwhile is raised once the save is complete."""
+  with _ctrl_c_deferred():
+    mngr.save(int(step), args=ocp.args.StandardSave(state), force=True)
+    mngr.wait_until_finished()
 
 
 def latest_step(workdir: str) -> int | None:

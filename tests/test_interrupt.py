@@ -76,6 +76,31 @@ def test_sigint_then_resume_is_bit_equal_to_an_uninterrupted_run(tmp_path):
   assert steps == sorted(set(steps)) and steps[-1] == 40     # no line lost or repeated across the interrupt
 
 
+def test_ctrl_c_during_a_checkpoint_save_is_raised_after_it(tmp_path, monkeypatch):
+  import threading
+  import jax.numpy as jnp
+  if threading.current_thread() is not threading.main_thread():
+    import pytest
+    pytest.skip("signal handlers need the main thread")
+  mngr = checkpoint.manager(str(tmp_path))
+  real_save = mngr.save
+
+  def interrupted_save(*args, **kwargs):
+    os.kill(os.getpid(), signal.SIGINT)        # Ctrl-C arrives in the middle of the save
+    time.sleep(0.05)
+    return real_save(*args, **kwargs)
+  monkeypatch.setattr(mngr, "save", interrupted_save)
+  raised = False
+  try:
+    checkpoint.save(mngr, 1, {"w": jnp.ones(3)})
+  except KeyboardInterrupt:
+    raised = True
+  mngr.close()
+  assert raised and checkpoint.latest_step(str(tmp_path)) == 1
+  restored = checkpoint.restore_params(str(tmp_path), {"w": jax.ShapeDtypeStruct((3,), np.float32)})
+  np.testing.assert_array_equal(np.asarray(restored["w"]), np.ones(3))
+
+
 KILL_MID_SAVE = r"""
 import os, signal, sys
 import numpy as np

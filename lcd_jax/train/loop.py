@@ -182,7 +182,9 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
           checkpoint.save(mngr, step, state)
     except KeyboardInterrupt:
       leaves = jax.tree.leaves(state)
-      if step > start and not any(getattr(x, "is_deleted", lambda: False)() for x in leaves):
+      # Not when the interrupt came during this step's own save (it completes first, then raises).
+      if (step > start and mngr.latest_step() != step
+          and not any(getattr(x, "is_deleted", lambda: False)() for x in leaves)):
         write_logs(log, wait=True)
         checkpoint.save(mngr, step, state)
       raise
