@@ -10,20 +10,29 @@ import tempfile
 import numpy as np
 
 
-def atomic_write_bytes(path: str, data: bytes) -> None:
+def atomic_write_with(path: str, write) -> None:
+  """Runs `write(tmp_path)` on a temporary file beside `path`, then renames it into place; on any
+  failure the temporary file is removed and `path` keeps its old contents."""
   directory = os.path.dirname(os.path.abspath(path))
   os.makedirs(directory, exist_ok=True)
   fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
+  os.close(fd)
   try:
-    with os.fdopen(fd, "wb") as f:
-      f.write(data)
-      f.flush()
-      os.fsync(f.fileno())
+    write(tmp)
     os.replace(tmp, path)
   except BaseException:
     if os.path.exists(tmp):
       os.unlink(tmp)
     raise
+
+
+def atomic_write_bytes(path: str, data: bytes) -> None:
+  def write(tmp: str) -> None:
+    with open(tmp, "wb") as f:
+      f.write(data)
+      f.flush()
+      os.fsync(f.fileno())
+  atomic_write_with(path, write)
 
 
 def atomic_write_text(path: str, text: str) -> None:

@@ -9,7 +9,6 @@ keys, errors by evo) and DIR/slam_trajectory.png. A synthetic: spec renders dept
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 

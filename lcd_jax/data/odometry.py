@@ -16,6 +16,7 @@ import numpy as np
 
 from lcd_jax import se2
 from lcd_jax.errors import LcdError, require
+from lcd_jax.io_utils import atomic_write_text
 
 FORMATS = {3: "x y heading", 4: "timestamp x y heading", 8: "TUM: timestamp x y z qx qy qz qw",
            12: "KITTI: 12 numbers of a 3 x 4 pose"}
@@ -41,9 +42,10 @@ def read_odometry(path: str, n_frames: int | None = None) -> tuple[np.ndarray, n
   if cols in (4, 8):
     stamps = a[:, 0]
     bad = np.nonzero(np.diff(stamps) <= 0)[0]
-    require(len(bad) == 0, f"{path}: timestamps out of order at line {bad[0] + 2 if len(bad) else 0} "
-                           f"({stamps[bad[0]] if len(bad) else 0} then {stamps[bad[0] + 1] if len(bad) else 0}); "
-                           "sort the file by time and drop repeated stamps")
+    if len(bad):
+      k = int(bad[0])
+      raise LcdError(f"{path}: timestamps out of order at line {k + 2} ({stamps[k]} then {stamps[k + 1]}); "
+                     "sort the file by time and drop repeated stamps")
   if cols == 3:
     poses = a
   elif cols == 4:
@@ -57,6 +59,5 @@ def read_odometry(path: str, n_frames: int | None = None) -> tuple[np.ndarray, n
 
 def write_planar(path: str, poses_Nx3) -> None:
   """Writes the 3-column form (what `read_odometry` reads back), atomically."""
-  from lcd_jax.io_utils import atomic_write_text
   lines = ["# x y heading (one pose per frame)"] + [f"{x:.6f} {y:.6f} {h:.6f}" for x, y, h in np.asarray(poses_Nx3)]
   atomic_write_text(path, "\n".join(lines) + "\n")

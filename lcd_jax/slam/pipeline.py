@@ -3,8 +3,8 @@
 `SlamInput` is what a robot logs (frames, odometry, and where it has them depth,
 intrinsics, ground truth). `correct_map(inputs, loops)` measures each loop's relative
 pose from its images (PnP with depth; without depth, or where PnP finds too few inliers, a
-loop says only "the same place": a position-only edge of `proximity_sigma`), runs the graph online with iSAM2 (robust loop
-edges) and, for comparison, solves the same edges by plain least squares. With ground
+loop says only "the same place": a position-only edge of `proximity_sigma`), runs the graph
+online with iSAM2 (robust loop edges) and, for comparison, solves the same edges by plain least squares. With ground
 truth it scores all three trajectories with evo (PROTOCOL.md's trajectory section).
 """
 
@@ -51,7 +51,7 @@ class SlamParams:
   graph: posegraph.GraphParams = posegraph.GraphParams()
   pnp: relpose.PnPParams = relpose.PnPParams()
   geometric: geometry.GeometricParams = geometry.GeometricParams()
-  proximity_sigma: float = 1.0         # position-only edges (no depth): how far apart "the same place" can be
+  proximity_sigma: float = 1.0         # position-only edges: how far apart "the same place" can be
   loop_iterations: int = 3             # extra iSAM2 iterations after a loop edge (it moves many poses)
   unposed: str = "position"            # loops PnP cannot pose: position (a position-only edge; world 4's ATE
                                        # 6.66 -> 0.58, world 1's 0.136 -> 0.127) | none (dropped)
@@ -86,11 +86,11 @@ def loop_edges(inputs: SlamInput, loops, params: SlamParams = SlamParams(), prog
   """(records, edges) of detected loops [(i, j, score), ...]: a relative pose for each that has one."""
   cache = geometry.FeatureCache(inputs.frames, params.geometric)
   records, edges = [], []
+  position_sigma = np.array([params.proximity_sigma, params.proximity_sigma, FREE_HEADING_SIGMA])
   for i, j, score in tqdm(loops, desc="loop poses", unit="loop", disable=not progress, dynamic_ncols=True):
     i, j = int(i), int(j)
     if inputs.depth is None:
-      sigma = np.array([params.proximity_sigma, params.proximity_sigma, FREE_HEADING_SIGMA])
-      edges.append(posegraph.LoopEdge(i, j, np.zeros(3), sigma))
+      edges.append(posegraph.LoopEdge(i, j, np.zeros(3), position_sigma))
       records.append(LoopRecord(i, j, float(score), "position", 0, "no depth: position-only edge"))
       continue
     r = relpose.relative_pose(cache[i], cache[j], inputs.depth[j], inputs.K(i), inputs.K(j), params.geometric,
@@ -99,8 +99,7 @@ def loop_edges(inputs: SlamInput, loops, params: SlamParams = SlamParams(), prog
       edges.append(posegraph.LoopEdge(i, j, r.pose, r.sigma))
       records.append(LoopRecord(i, j, float(score), "pnp", r.inliers))
     elif params.unposed == "position":
-      sigma = np.array([params.proximity_sigma, params.proximity_sigma, FREE_HEADING_SIGMA])
-      edges.append(posegraph.LoopEdge(i, j, np.zeros(3), sigma))
+      edges.append(posegraph.LoopEdge(i, j, np.zeros(3), position_sigma))
       records.append(LoopRecord(i, j, float(score), "position", r.inliers, f"no PnP pose ({r.reason}): position-only edge"))
     else:
       records.append(LoopRecord(i, j, float(score), "none", r.inliers, r.reason))

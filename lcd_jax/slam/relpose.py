@@ -105,9 +105,9 @@ def relative_pose(current: Features, old: Features, old_depth_HxW: np.ndarray, K
   inl = inl.reshape(-1)
   rvec, tvec = cv2.solvePnPRefineLM(P[inl], uv[inl], K_current, None, rvec, tvec)
   R, _ = cv2.Rodrigues(rvec)
-  t = tvec.reshape(3)
-  # The old camera's origin and forward axis seen from the current camera: se2.between(current, old).
-  old_in_current = np.array([t[2], t[0], np.arctan2(R[0, 2], R[2, 2])])
+  # [R | t] maps old-camera points into the current camera: the old camera's pose seen from the
+  # current one, i.e. se2.between(current, old), in the same camera axes as KITTI's poses.
+  old_in_current = se2.from_camera_poses(np.c_[R, tvec.reshape(3)])[0]
   pose = se2.between(old_in_current, np.zeros(3))
   sigma, rms = planar_covariance(pose, P[inl], uv[inl], K_current, params.sigma_floor)
   return RelativePose(True, pose, sigma, n_in, len(pairs), rms)

@@ -52,8 +52,9 @@ def detect_loops(model, dataset: Dataset, *, workdir: str | None = None, thresho
   det, source = make_detector(model, config, workdir=workdir, threshold=threshold, image_size=dataset.image_size,
                               progress=progress)
   r = process_sequence(det, dataset.frames, progress=progress)
-  return reported_loops(r), {"threshold": float(det.config.threshold), "threshold_source": source,
-                 "exclude": int(det.config.exclude), "verify_skipped": det.geometry_skipped}
+  facts = {"threshold": float(det.config.threshold), "threshold_source": source,
+           "exclude": int(det.config.exclude), "verify_skipped": det.geometry_skipped}
+  return reported_loops(r), facts
 
 
 def reported_loops(result) -> list:

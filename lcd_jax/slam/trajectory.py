@@ -8,8 +8,6 @@ become evo's 3D trajectories on the z = 0 plane.
 from __future__ import annotations
 
 import copy
-import os
-import tempfile
 
 import numpy as np
 from evo.core import metrics, trajectory
@@ -17,6 +15,7 @@ from evo.core.units import Unit
 from evo.tools import file_interface
 
 from lcd_jax.errors import require
+from lcd_jax.io_utils import atomic_write_with
 
 RPE_DELTAS = (1, 100)
 
@@ -57,27 +56,13 @@ def errors(est_Nx3, ref_Nx3) -> dict:
           "rpe_rmse": {str(d): rpe_rmse(est_Nx3, ref_Nx3, d) for d in RPE_DELTAS if len(ref_Nx3) > d}}
 
 
-def _atomic(path: str, write) -> None:
-  """Runs `write(tmp_path)` then moves the file into place, so a crash never leaves half a file."""
-  directory = os.path.dirname(os.path.abspath(path))
-  os.makedirs(directory, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-  os.close(fd)
-  try:
-    write(tmp)
-    os.replace(tmp, path)
-  finally:
-    if os.path.exists(tmp):
-      os.unlink(tmp)
-
-
 def write_tum(path: str, poses_Nx3, timestamps_N=None) -> None:
   """TUM format: `timestamp x y z qx qy qz qw` per line."""
   traj = to_evo(poses_Nx3, timestamps_N)
-  _atomic(path, lambda tmp: file_interface.write_tum_trajectory_file(tmp, traj))
+  atomic_write_with(path, lambda tmp: file_interface.write_tum_trajectory_file(tmp, traj))
 
 
 def write_kitti(path: str, poses_Nx3) -> None:
   """KITTI format: the first three rows of each 4 x 4 pose, row-major, per line."""
   traj = to_evo(poses_Nx3)
-  _atomic(path, lambda tmp: file_interface.write_kitti_poses_file(tmp, traj))
+  atomic_write_with(path, lambda tmp: file_interface.write_kitti_poses_file(tmp, traj))
