@@ -21,7 +21,7 @@ import numpy as np
 
 from lcd_jax import checkpoint
 from lcd_jax.batching import batched
-from lcd_jax.config_utils import from_json
+from lcd_jax.config_utils import from_json, with_task_defaults
 from lcd_jax.data import images as image_io
 from lcd_jax.errors import LcdError, require
 from lcd_jax.models import build, init_params, to_model_input
@@ -106,7 +106,7 @@ def load(workdir: str, step: int | None = None) -> Model:
   require(os.path.isfile(path), f"{workdir}: no config.json here; pass the --workdir of a `lcd train` run")
   try:
     with open(path) as f:
-      config = from_json(f.read())
+      config = with_task_defaults(from_json(f.read()))
   except (json.JSONDecodeError, ValueError) as e:
     raise LcdError(f"{path}: unreadable config ({e}); retrain or restore the file") from None
   require(checkpoint.latest_step(workdir) is not None,

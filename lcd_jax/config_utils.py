@@ -80,4 +80,28 @@ def from_json(text: str) -> ml_collections.ConfigDict:
   return ml_collections.ConfigDict(json.loads(text), type_safe=True)
 
 
-__all__ = ["load_config", "load_module", "apply_overrides", "placeholder_free", "from_json"]
+CONFIGS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+TASK_CONFIGS = {"autoencoder": "deconvnet_ae.py", "siamese": "siamese.py", "segmenter": "segmenter.py"}
+
+
+def deep_update(dst: dict, src: dict) -> dict:
+  """`dst` with every value of `src` written over it, nested dicts merged (in place; returned)."""
+  for k, v in src.items():
+    if isinstance(v, dict) and isinstance(dst.get(k), dict):
+      deep_update(dst[k], v)
+    else:
+      dst[k] = v
+  return dst
+
+
+def with_task_defaults(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """A workdir's saved config completed with the fields its task's config file has gained since
+  (`configs/<task>.py` stays the one home of every default)."""
+  require("task" in config and str(config.task) in TASK_CONFIGS,
+          f"config task={config.get('task')!r}: use one of {', '.join(TASK_CONFIGS)}")
+  base = placeholder_free(load_module(os.path.join(CONFIGS_DIR, TASK_CONFIGS[str(config.task)])).get_config())
+  return ml_collections.ConfigDict(deep_update(base, config.to_dict()), type_safe=True)
+
+
+__all__ = ["load_config", "load_module", "apply_overrides", "placeholder_free", "from_json", "deep_update",
+           "with_task_defaults", "CONFIGS_DIR"]

@@ -19,7 +19,7 @@ from lcd_jax.config_utils import load_config
 from lcd_jax.data.specs import load_dataset
 from lcd_jax.detector.calibration import make_detector
 from lcd_jax.detector.config import default_config
-from lcd_jax.detector.evaluate import evaluate_result, process_sequence
+from lcd_jax.detector.evaluate import evaluate_result, metrics_row, process_sequence
 from lcd_jax.eval import runner
 from lcd_jax.data.world_figures import draw_world
 from lcd_jax.slam import pipeline
@@ -60,8 +60,10 @@ def run_demo(workdir: str = "runs/demo", *, steps: int | None = None, train_spec
   written = [os.path.join(workdir, n) for n in ("world_frames.png", "world_gt.png")]
   if detector:
     print("demo: 4/5 streaming it through the online detector")
-    row, result = detector_row(model, model_dir, dataset)
+    row, ranking, result = detector_row(model, model_dir, dataset)
     report.summary["rows"].insert(2, row)
+    # Its PR curve beside the others, with the point its calibrated threshold picks.
+    report.metrics["detector"] = {**ranking, "operating_point": (row["recall"], row["precision"])}
     print("demo: 5/5 correcting the drifting odometry with the detected loops (lcd slam)")
     slam = correct_world_map(eval_spec, reported_loops(result), os.path.join(workdir, "slam"))
     report.summary["slam"] = slam
@@ -86,14 +88,10 @@ def correct_world_map(eval_spec: str, loops, out_dir: str) -> dict:
 
 def detector_row(model, model_dir: str, dataset):
   """The online detector (default config, the model's calibrated threshold) over `dataset`
-  -> (its eval row, its `SequenceResult`)."""
+  -> (its eval row, the PR curve of its ranking, its `SequenceResult`)."""
   config = default_config()
   config.exclude = int(dataset.exclude) if dataset.exclude > 0 else int(config.exclude)
   det, _ = make_detector(model, config, workdir=model_dir, image_size=dataset.image_size)
   result = process_sequence(det, dataset.frames, dataset.queries, online=True)
-  m = evaluate_result(result, dataset, exclude=int(det.config.exclude))
-  row = {"method": "detector", **{k: round(float(m[k]), 6) for k in ("r_at_1", "r_at_100p", "ap")},
-         "n_queries": int(m["n_queries"]), "ms_per_query": round(float(m["ms_per_query"]), 4),
-         "threshold": round(float(det.config.threshold), 4), "precision": round(float(m["precision"]), 6),
-         "recall": round(float(m["recall"]), 6)}
-  return row, result
+  m = evaluate_result(result, dataset, exclude=int(det.config.exclude), curve=True)
+  return metrics_row(m, det), m["ranking"], result

@@ -460,6 +460,30 @@ def test_sequence_mode_equals_offline_sequence_and_verification(encoder, seq_wor
   assert np.all(online.candidates == online.raw_candidates)     # threshold -1e9: every best match is reported
 
 
+def test_detector_metrics_rank_every_query_and_report_the_operating_point(encoder, seq_world):
+  """The detector row ranks every query's best match (PROTOCOL.md's sweep, as `lcd eval --seq --verify`
+  does) and reports the loops declared at its threshold beside it."""
+  from lcd_jax.detector.evaluate import evaluate_result, metrics_row, process_sequence
+  from lcd_jax.eval import protocol, runner
+  det = LoopDetector({"mode": "sequence", "center": "none", "exclude": 20, "sequence": 5, "verify_top_k": 3,
+                      "threshold": 2.0}, encoder)
+  result = process_sequence(det, seq_world.frames, progress=False)
+  m = evaluate_result(result, seq_world, exclude=20, curve=True)
+  low, _ = encoder.many(seq_world.frames)
+  staged, _, _ = runner.staged_result(low @ low.T, seq_world, runner.Stages(seq=5, verify=3), verbose=False)
+  declared = result.candidates >= 0
+  assert 0 < declared.sum() < (result.raw_candidates >= 0).sum()   # the threshold drops some best matches
+  assert m["r_at_1"] == pytest.approx(staged["r_at_1"]) and m["ap"] == pytest.approx(staged["ap"], abs=1e-3)
+  gt = np.tril(seq_world.gt, -1)
+  tp = protocol.true_positive_mask(result.candidates, gt, seq_world.tolerance)
+  assert m["precision"] == pytest.approx(tp.sum() / declared.sum())
+  assert m["recall"] == pytest.approx(tp.sum() / gt.any(1).sum()) == pytest.approx(m["reported_r_at_1"])
+  assert m["reported_ap"] <= m["recall"] + 1e-9 < m["r_at_1"]     # the reported curve stops at the threshold
+  row = metrics_row(m, det)
+  assert row["method"] == "detector" and row["threshold"] == 2.0 and row["n_declared"] == int(declared.sum())
+  assert m["ranking"]["ap"] == m["ap"] and len(m["ranking"]["recall"]) > 1
+
+
 def test_sequence_mode_resumes_from_a_saved_map_identically(encoder, seq_world, tmp_path):
   """The last queries' rows travel with the map: a resumed stream reports what an unbroken one does."""
   cfg = {"mode": "sequence", "center": "none", "exclude": 20, "sequence": 6, "threshold": 1.0}

@@ -448,3 +448,26 @@ def test_train_from_autoencoder_and_load(tmp_path):
   moved = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
                        model.variables["params"]["encoder"], ae_params["encoder"])
   assert 0 < max(jax.tree.leaves(moved)) < 0.1
+
+
+def test_workdir_of_an_older_version_loads_with_the_config_files_defaults(tmp_path):
+  """A config.json written before a field existed loads with that field from configs/siamese.py,
+  the one home of defaults (no default repeated in the model code)."""
+  from lcd_jax.train.loop import train_and_evaluate
+  data = tiny_nordland(tmp_path / "nord.npz")
+  config = apply_overrides(load_config(SIAMESE), {**TINY, "data": f"nordland:{data}", "num_steps": 1,
+                                                  "pairs.neg_gap": 3, "eval.neg_gap": 3, "batch_size": 8,
+                                                  "warmup_steps": 1, "log_every": 1, "checkpoint_every": 1})
+  work = str(tmp_path / "old")
+  train_and_evaluate(config, work, progress=False)
+  path = os.path.join(work, "config.json")
+  with open(path) as f:
+    saved = json.load(f)
+  for key in ("input_norm", "hog_weight", "whiten", "tta_shifts"):
+    del saved["model"][key]
+  with open(path, "w") as f:
+    json.dump(saved, f)
+  model = lcd_jax.load(work)
+  defaults = load_config(SIAMESE).model
+  assert model.config.model.input_norm == defaults.input_norm and model.config.model.whiten == defaults.whiten
+  assert model.describe(np.load(data)["winter"][:2]).shape[0] == 2

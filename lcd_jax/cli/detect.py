@@ -159,7 +159,7 @@ def run(args) -> int:
   if args.load_map:
     threshold_source = "map"
   if len(det) == 0:
-    from lcd_jax.detector.evaluate import evaluate_result, process_sequence
+    from lcd_jax.detector.evaluate import evaluate_result, metrics_row, process_sequence
     r = process_sequence(det, dataset.frames, dataset.queries if cross else None, online=not args.batch,
                          progress=progress)
     rows = [(i, r.candidates[i], r.scores[i], r.verified[i]) for i in range(len(r.candidates)) if r.candidates[i] >= 0]
@@ -181,15 +181,11 @@ def run(args) -> int:
     require(dataset.gt is not None or args.load_map,
             f"{spec}: no ground truth, so --json has nothing to score; pass a dataset with ground truth")
     if metrics is not None:
-      row = {"method": "detector", **{k: metrics[k] for k in ("r_at_1", "r_at_100p", "ap", "n_queries")},
-             "ms_per_query": metrics["ms_per_query"],
-             **{k: metrics[k] for k in ("accuracy", "precision", "recall", "n_declared", "ungated_ap",
-                                        "ungated_r_at_1", "ungated_r_at_100p", "n_keyframes")},
-             "alpha": float(det.config.alpha), "beta": float(det.config.beta), "gamma": float(det.config.gamma),
-             "exclude": int(metrics["exclude"]), "mode": str(det.config.mode), "mask": str(det.config.mask),
-             "threshold": float(det.config.threshold), "threshold_source": threshold_source,
-             "verify_skipped": det.geometry_skipped,
-             "timing": "batch" if args.batch else "online"}
+      row = metrics_row(metrics, det)
+      row.update({"alpha": float(det.config.alpha), "beta": float(det.config.beta), "gamma": float(det.config.gamma),
+                  "exclude": int(metrics["exclude"]), "mode": str(det.config.mode), "mask": str(det.config.mask),
+                  "threshold_source": threshold_source, "verify_skipped": det.geometry_skipped,
+                  "timing": "batch" if args.batch else "online"})
       atomic_write_json(args.json_path, {"dataset": spec, "protocol": dataset.protocol,
                                          "n_frames": int(metrics["n_frames"]), "rows": [row]})
       summary.update({k: metrics[k] for k in ("r_at_1", "r_at_100p", "ap", "accuracy", "ms_per_query")})

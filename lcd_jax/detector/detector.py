@@ -126,7 +126,7 @@ class _Buffer:
 
 
 def _resolve_config(config):
-  from lcd_jax.config_utils import apply_overrides
+  from lcd_jax.config_utils import apply_overrides, deep_update
   from lcd_jax.detector.config import default_config
   if config is None:
     return default_config()
@@ -135,16 +135,7 @@ def _resolve_config(config):
   base = default_config()
   # A config from an older file may lack newer fields: fill them from the defaults.
   merged = base.to_dict()
-  _deep_update(merged, config.to_dict() if hasattr(config, "to_dict") else dict(config))
-  return ml_collections.ConfigDict(merged)
-
-
-def _deep_update(dst: dict, src: dict) -> None:
-  for k, v in src.items():
-    if isinstance(v, dict) and isinstance(dst.get(k), dict):
-      _deep_update(dst[k], v)
-    else:
-      dst[k] = v
+  return ml_collections.ConfigDict(deep_update(merged, config.to_dict() if hasattr(config, "to_dict") else dict(config)))
 
 
 def _check_config(c) -> None:

@@ -195,22 +195,42 @@ def gated_accuracy(candidates, gt, *, in_sequence: bool, exclude: int, tolerance
           "n_declared": n_decl, "n_true_positives": n_tp}
 
 
-def evaluate_result(result: SequenceResult, dataset, *, exclude: int, tolerance: int | None = None) -> dict:
-  """PROTOCOL.md metrics of the reported loops (and of the ungated candidates), plus gated accuracy."""
+def evaluate_result(result: SequenceResult, dataset, *, exclude: int, tolerance: int | None = None,
+                    curve: bool = False) -> dict:
+  """PROTOCOL.md metrics of the detector, plus its operating point.
+
+  r_at_1 / r_at_100p / ap rank every query's best match by its score (PROTOCOL.md's threshold
+  sweep; in two_tier / single mode the match before gamma and consistency, so the sweep plays
+  gamma's role). reported_*, precision, recall, accuracy and n_declared describe the loops
+  the detector reports at its own thresholds. curve=True adds `ranking`, the sweep's PR curve (arrays).
+  """
   from lcd_jax.data.dataset import IN_SEQUENCE
   from lcd_jax.eval.protocol import evaluate_candidates
   require(dataset.gt is not None, f"{dataset.name}: no ground truth, so nothing can be scored")
   in_seq = dataset.protocol == IN_SEQUENCE
   tol = (dataset.tolerance if tolerance is None else int(tolerance)) if in_seq else 0
-  gated = evaluate_candidates(result.candidates, result.scores, dataset.gt, in_sequence=in_seq, tolerance=tol)
-  raw = evaluate_candidates(result.raw_candidates, result.raw_scores, dataset.gt, in_sequence=in_seq, tolerance=tol)
-  acc = gated_accuracy(result.candidates, dataset.gt, in_sequence=in_seq, exclude=exclude, tolerance=tol)
-  out = {k: gated[k] for k in ("r_at_1", "r_at_100p", "ap", "n_queries", "n_frames")}
-  out.update(acc)
-  out.update({"ungated_r_at_1": raw["r_at_1"], "ungated_r_at_100p": raw["r_at_100p"], "ungated_ap": raw["ap"],
-              "ms_per_query": result.ms_per_query, "n_keyframes": result.n_keyframes,
-              "exclude": exclude if in_seq else 0, "tolerance": tol})
+  ranking = evaluate_candidates(result.raw_candidates, result.raw_scores, dataset.gt, in_sequence=in_seq,
+                                tolerance=tol)
+  reported = evaluate_candidates(result.candidates, result.scores, dataset.gt, in_sequence=in_seq, tolerance=tol)
+  out = {k: ranking[k] for k in ("r_at_1", "r_at_100p", "ap", "n_queries", "n_frames")}
+  out.update(gated_accuracy(result.candidates, dataset.gt, in_sequence=in_seq, exclude=exclude, tolerance=tol))
+  out.update({"reported_r_at_1": reported["r_at_1"], "reported_r_at_100p": reported["r_at_100p"],
+              "reported_ap": reported["ap"], "ms_per_query": result.ms_per_query,
+              "n_keyframes": result.n_keyframes, "exclude": exclude if in_seq else 0, "tolerance": tol})
+  if curve:
+    out["ranking"] = ranking
   return out
+
+
+def metrics_row(metrics: dict, detector) -> dict:
+  """The `detector` row of an eval JSON (PROTOCOL.md's keys first, then the operating point)."""
+  row = {"method": "detector", **{k: round(float(metrics[k]), 6) for k in ("r_at_1", "r_at_100p", "ap")},
+         "n_queries": int(metrics["n_queries"]), "ms_per_query": round(float(metrics["ms_per_query"]), 4),
+         "threshold": round(float(detector.config.threshold), 4)}
+  row.update({k: round(float(metrics[k]), 6) for k in ("precision", "recall", "accuracy", "reported_r_at_1",
+                                                        "reported_r_at_100p", "reported_ap")})
+  row.update(n_declared=int(metrics["n_declared"]), n_keyframes=int(metrics["n_keyframes"]))
+  return row
 
 
 def single_stage(low_db: np.ndarray, dataset, *, low_q: np.ndarray | None = None, exclude: int | None = None) -> dict:

@@ -95,13 +95,15 @@ def markdown_tables(result: dict, title: str = "") -> str:
              f"{result['n_keyframes']} key frames of {result['n_frames']} frames, best in bold.\n")
   out.append(_grid(rows, "accuracy", ".4f"))
   out.append("\nAP of the reported loops (PROTOCOL.md):\n")
-  out.append(_grid(rows, "ap", ".4f"))
-  out.append("\n| alpha | gamma | accuracy | precision | recall | R@1 | R@100P | AP | AP (ungated) | declared | search ms/query |")
-  out.append("|---|---|---|---|---|---|---|---|---|---|---|")
+  out.append(_grid(rows, "reported_ap", ".4f"))
+  out.append("\nR@1 / R@100P / AP rank every query's best match; \"reported\" counts only the loops reported.\n")
+  out.append("| alpha | gamma | accuracy | precision | recall | R@1 | R@100P | AP | R@100P (reported) | AP (reported) "
+             "| declared | search ms/query |")
+  out.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
   for r in sorted(rows, key=lambda r: (r["alpha"], r["gamma"])):
     out.append(f"| {r['alpha']:g} | {r['gamma']:g} | {r['accuracy']:.4f} | {r['precision']:.4f} | "
                f"{r['recall']:.4f} | {r['r_at_1']:.4f} | {r['r_at_100p']:.4f} | {r['ap']:.4f} | "
-               f"{r['ungated_ap']:.4f} | {r['n_declared']} | {r['ms_per_query']:.3f} |")
+               f"{r['reported_r_at_100p']:.4f} | {r['reported_ap']:.4f} | {r['n_declared']} | {r['ms_per_query']:.3f} |")
   out.append("\nSingle-stage search of the same model (argmax over every allowed frame, PROTOCOL.md):\n")
   out.append("| features | R@1 | R@100P | AP | queries |")
   out.append("|---|---|---|---|---|")
@@ -160,13 +162,13 @@ def ablation_table(result: dict, title: str = "") -> str:
   out = [f"### {title}\n"] if title else []
   out.append(f"Masking ablation; detector alpha={result['alpha']:g}, beta={result['beta']:g}, "
              f"gamma={result['gamma']:g}, exclusion window {result['exclude']}.\n")
-  out.append("| mask | accuracy | precision | recall | R@1 | AP | R@1 (ungated) | AP (ungated) | key frames "
+  out.append("| mask | accuracy | precision | recall | R@1 | AP | R@1 (reported) | AP (reported) | key frames "
              "| single-stage low R@1 / AP | single-stage high R@1 / AP |")
   out.append("|---|---|---|---|---|---|---|---|---|---|---|")
   for r in result["rows"]:
     sl, sh = r["single_low"], r["single_high"]
     out.append(f"| {r['mask']} | {r['accuracy']:.4f} | {r['precision']:.4f} | {r['recall']:.4f} | "
-               f"{r['r_at_1']:.4f} | {r['ap']:.4f} | {r['ungated_r_at_1']:.4f} | {r['ungated_ap']:.4f} | "
+               f"{r['r_at_1']:.4f} | {r['ap']:.4f} | {r['reported_r_at_1']:.4f} | {r['reported_ap']:.4f} | "
                f"{r['n_keyframes']} | {sl['r_at_1']:.4f} / {sl['ap']:.4f} | {sh['r_at_1']:.4f} / {sh['ap']:.4f} |")
   return "\n".join(out) + "\n"
 

@@ -20,8 +20,11 @@ def pr_curves(report):
   for name, m in report.metrics.items():
     r, p = m["recall"], m["precision"]
     if len(r):
-      ax.step(np.r_[0.0, r], np.r_[p[0], p], where="post",
-              label=f"{name}  AP {m['ap']:.3f}  R@1 {m['r_at_1']:.3f}  R@100P {m['r_at_100p']:.3f}")
+      line, = ax.step(np.r_[0.0, r], np.r_[p[0], p], where="post",
+                      label=f"{name}  AP {m['ap']:.3f}  R@1 {m['r_at_1']:.3f}  R@100P {m['r_at_100p']:.3f}")
+      if "operating_point" in m:   # (recall, precision) where a detector's threshold reports loops
+        ax.plot(*m["operating_point"], "o", color=line.get_color(), markersize=6,
+                label=f"{name} at its threshold: precision {m['operating_point'][1]:.3f}")
   s = report.summary
   ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.02),
          title=f"{s['dataset']}\n{s['protocol']}, {s['n_frames']} frames")

@@ -23,7 +23,7 @@ def build(model_config):
   name = model_config.name
   if name == "deconvnet_ae":
     return DeconvNetAE(input_size=_tuple2(model_config.input_size), stages=_stages(model_config.stages),
-                       lca_dim=int(model_config.lca_dim), activation=str(model_config.get("activation", "elu")))
+                       lca_dim=int(model_config.lca_dim), activation=str(model_config.activation))
   if name == "siamese":
     from lcd_jax.models.siamese import build_siamese
     return build_siamese(model_config)

@@ -413,36 +413,36 @@ def build_siamese(model_config) -> SiameseNet:
   require(distance in DISTANCES, f"config.model.distance={distance!r}: use one of {', '.join(DISTANCES)}")
   dropout = float(model_config.dropout)
   require(0.0 <= dropout < 1.0, f"config.model.dropout={dropout}: must be in [0, 1)")
-  input_norm = str(model_config.get("input_norm", "none"))  # absent in workdirs of older versions
+  input_norm = str(model_config.input_norm)
   require(input_norm in INPUT_NORMS, f"config.model.input_norm={input_norm!r}: use one of {', '.join(INPUT_NORMS)}")
-  branch_feature = str(model_config.get("branch_feature", "code"))
+  branch_feature = str(model_config.branch_feature)
   require(branch_feature in BRANCH_FEATURES,
           f"config.model.branch_feature={branch_feature!r}: use one of {', '.join(BRANCH_FEATURES)}")
-  patch_window = int(model_config.get("patch_window", 8))
-  patch_eps = float(model_config.get("patch_eps", 0.02))
+  patch_window = int(model_config.patch_window)
+  patch_eps = float(model_config.patch_eps)
   require(patch_window >= 1 and patch_eps > 0,
           f"config.model.patch_window={patch_window}, patch_eps={patch_eps}: need a window of >= 1 pixel "
           "and a positive eps")
-  pixel_weight = float(model_config.get("pixel_weight", 0.0))
-  pixel_window = int(model_config.get("pixel_window", 4))
+  pixel_weight = float(model_config.pixel_weight)
+  pixel_window = int(model_config.pixel_window)
   require(0.0 <= pixel_weight < 1.0 and pixel_window >= 1,
           f"config.model.pixel_weight={pixel_weight}, pixel_window={pixel_window}: need a weight in [0, 1) "
           "and a window of >= 1 pixel")
-  hog_weight = float(model_config.get("hog_weight", 0.0))
+  hog_weight = float(model_config.hog_weight)
   require(hog_weight >= 0.0 and pixel_weight + hog_weight < 1.0,
           f"config.model.pixel_weight={pixel_weight} + hog_weight={hog_weight}: weights >= 0 summing to under 1")
   require(pixel_weight + hog_weight == 0.0 or (head == "embedding" and distance != "mahalanobis"),
           f"config.model.pixel_weight={pixel_weight} / hog_weight={hog_weight} fuse the embedding with "
           "hand-made descriptors: that needs model.head=embedding with distance euclidean or cosine")
-  tta_shifts = _ints(model_config.get("tta_shifts", ()))
+  tta_shifts = _ints(model_config.tta_shifts)
   w = int(model_config.input_size[1])
   require(all(abs(v) < w for v in tta_shifts), f"config.model.tta_shifts={tta_shifts}: shifts must be under the "
                                                f"image width ({w} pixels)")
-  members = int(model_config.get("members", 1))
+  members = int(model_config.members)
   require(members >= 1 and (members == 1 or (head == "embedding" and distance != "mahalanobis")),
           f"config.model.members={members}: an ensemble (> 1) needs model.head=embedding with distance "
           "euclidean or cosine")
-  whiten = str(model_config.get("whiten", "none"))
+  whiten = str(model_config.whiten)
   require(whiten in WHITENINGS and (whiten == "none" or (head == "embedding" and distance != "mahalanobis")),
           f"config.model.whiten={whiten!r}: use one of {', '.join(WHITENINGS)}; \"pairs\" needs "
           "model.head=embedding with distance euclidean or cosine")
@@ -455,8 +455,8 @@ def build_siamese(model_config) -> SiameseNet:
                     stages=tuple(_ints(s) for s in model_config.stages),
                     lca_dim=int(model_config.lca_dim), head=head, hidden=hidden,
                     embed_dim=int(model_config.embed_dim), distance=distance, dropout=dropout,
-                    input_norm=input_norm, activation=str(model_config.get("activation", "elu")),
+                    input_norm=input_norm, activation=str(model_config.activation),
                     branch_feature=branch_feature, patch_window=patch_window, patch_eps=patch_eps,
                     pixel_weight=pixel_weight, pixel_window=pixel_window, hog_weight=hog_weight,
-                    pixel_in_loss=bool(model_config.get("pixel_in_loss", False)), tta_shifts=tta_shifts,
+                    pixel_in_loss=bool(model_config.pixel_in_loss), tta_shifts=tta_shifts,
                     members=members, whiten=whiten)

@@ -272,7 +272,7 @@ def get_batch(data, config, step: int) -> dict:
 def after_training(module, params, config, data):
   """model.whiten = "pairs": fits every descriptor part's whitening map (models/whitening.py) on
   the training pool's positive pairs, as `describe` sees those images (test-time shifts included)."""
-  if str(config.model.get("whiten", "none")) == "none":
+  if str(config.model.whiten) == "none":
     return params
   from lcd_jax.models import whitening
   rel = data["relation"]

@@ -34,7 +34,7 @@ def make_optimizer(config) -> optax.GradientTransformation:
     raise LcdError(f"config.optimizer={config.optimizer!r}: use adam, adamw or sgd")
   if float(config.grad_clip) > 0:
     opt = optax.chain(optax.clip_by_global_norm(float(config.grad_clip)), opt)
-  if "model" in config and str(config.model.get("whiten", "none")) != "none":
+  if "whiten" in config.model and str(config.model.whiten) != "none":   # only Siamese models whiten
     # Whitening maps are fitted after training (models/whitening.py), never moved by the optimiser
     # (nor by its weight decay). Only then is the optimiser wrapped: older checkpoints keep their state.
     from lcd_jax.models.whitening import is_fitted_param
