@@ -174,6 +174,9 @@ def test_cli_errors_are_one_line(tmp_path, loop_spec, capsys):
   assert "nothing to evaluate" in capsys.readouterr().err
   assert main(["eval", "--dataset", loop_spec, "--workdir", str(tmp_path / "nope")]) == 2
   assert "config.json" in capsys.readouterr().err
+  assert main(["eval", "--dataset", "synthetic:frames=30,seed=0,size=32x64", "--baselines", "raw"]) == 2
+  err = capsys.readouterr().err.strip()
+  assert "30 frames are not more than the exclusion window (50)" in err and len(err.splitlines()) == 1
 
 
 # --------------------------------------------------------------------------- stages: --seq L, --verify K

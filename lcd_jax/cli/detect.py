@@ -21,6 +21,7 @@ import os
 import sys
 
 from lcd_jax.errors import require
+from lcd_jax.eval import protocol
 
 ACCEPTS_OVERRIDES = True   # --config.FIELD=VALUE overrides detector config fields
 
@@ -142,9 +143,8 @@ def run(args) -> int:
     config.exclude = _exclude(args, dataset, config)
     require(not args.json_path or dataset.gt is not None or args.load_map,
             f"{spec}: no ground truth, so --json has nothing to score; pass a dataset with ground truth")
-    require(args.load_map or len(dataset.frames) > config.exclude,
-            f"{spec}: {len(dataset.frames)} frames are not more than the exclusion window ({config.exclude}), so no "
-            "frame could match an earlier one; pass a longer sequence or a smaller --exclude")
+    if not args.load_map:
+      protocol.require_longer_than_window(spec, len(dataset.frames), int(config.exclude))
   if args.load_map:
     det = LoopDetector.load(args.load_map, model, config_overrides=_cli_overrides(args) or None)
   else:

@@ -129,6 +129,12 @@ def effective_exclude(dataset: Dataset, exclude: int | None = None) -> int:
   return max(w, 1)
 
 
+def require_longer_than_window(name: str, n_frames: int, exclude: int) -> None:
+  """A one-line error for an in-sequence dataset in which no frame may match an earlier one."""
+  require(n_frames > exclude, f"{name}: {n_frames} frames are not more than the exclusion window ({exclude}), "
+                              "so no frame could match an earlier one; pass a longer sequence or a smaller --exclude")
+
+
 def evaluate_similarity(S_MxN: np.ndarray, dataset: Dataset, *, exclude: int | None = None,
                         tolerance: int | None = None) -> dict:
   """PROTOCOL.md metrics from a similarity matrix (higher = more similar).

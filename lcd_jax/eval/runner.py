@@ -171,6 +171,8 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
   require(len(methods) > 0, "nothing to evaluate: name --baselines and/or a --workdir")
   require(dataset.gt is not None,
           f"{dataset.name}: no ground truth, so nothing can be scored; pass gt=FILE in the dataset spec")
+  if dataset.protocol == IN_SEQUENCE:
+    protocol.require_longer_than_window(dataset.name, int(dataset.n_frames), protocol.effective_exclude(dataset, exclude))
   rows, metrics, previews = [], {}, {}
   n_q = len(baselines_lib.query_images(dataset))
   for name, m in methods.items():
