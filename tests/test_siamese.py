@@ -471,3 +471,61 @@ def test_workdir_of_an_older_version_loads_with_the_config_files_defaults(tmp_pa
   defaults = load_config(SIAMESE).model
   assert model.config.model.input_norm == defaults.input_norm and model.config.model.whiten == defaults.whiten
   assert model.describe(np.load(data)["winter"][:2]).shape[0] == 2
+
+
+def test_checkpoint_selection_keeps_the_step_best_on_the_tune_slice(tmp_path):
+  """select.every scores the tune slice every N steps; the workdir's model is the best step's
+  parameters (recomputed here from the loaded model), the scores are on disk, and a run resumed
+  halfway selects exactly as an unbroken one."""
+  from lcd_jax.train import selection
+  from lcd_jax.train import siamese as task
+  from lcd_jax.train.loop import train_and_evaluate
+  data = tiny_nordland(tmp_path / "nord.npz")
+  config = apply_overrides(load_config(SIAMESE), {
+      **TINY, "data": f"nordland:{data}", "loss": "triplet", "model.head": "embedding", "mining": "semi_hard",
+      "pairs.neg_gap": 3, "eval.neg_gap": 3, "tune_fraction": 0.25, "batch_size": 8, "num_steps": 6,
+      "warmup_steps": 1, "log_every": 2, "checkpoint_every": 2, "learning_rate": 0.05,
+      "select.every": 2, "select.metric": "ap"})
+  work = str(tmp_path / "run")
+  result = train_and_evaluate(config, work, progress=False)
+  chosen = selection.load(work, "ap")
+  assert sorted(chosen.scores) == [2, 4, 6] and chosen.best_step == max(chosen.scores, key=chosen.scores.get)
+  assert result.summary["selected_step"] == chosen.best_step
+  model = lcd_jax.load(work)
+  data_split = task.prepare(config)
+  rescored = task.select_score(model.module, model.variables["params"], config, data_split)
+  assert rescored == pytest.approx(chosen.best_score, abs=1e-6)
+  # Interrupted after step 2 and resumed: the same scores and the same selected parameters.
+  split = str(tmp_path / "split")
+  train_and_evaluate(config, split, stop_at_step=2, progress=False)
+  train_and_evaluate(config, split, progress=False)
+  assert selection.load(split, "ap").scores == pytest.approx(chosen.scores)
+  a, b = model.variables["params"], lcd_jax.load(split).variables["params"]
+  jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)), a, b)
+  with pytest.raises(LcdError, match="tune_fraction"):
+    train_and_evaluate(apply_overrides(config, {"tune_fraction": 0.0}), str(tmp_path / "bad"), progress=False)
+
+
+def test_selection_swaps_in_an_earlier_best_step(tmp_path, monkeypatch):
+  """When an earlier step scored best, its parameters (not the last step's) become the model."""
+  from lcd_jax.train import selection
+  from lcd_jax.train import siamese as task
+  from lcd_jax.train.loop import train_and_evaluate
+  data = tiny_nordland(tmp_path / "nord.npz")
+  config = apply_overrides(load_config(SIAMESE), {
+      **TINY, "data": f"nordland:{data}", "loss": "triplet", "model.head": "embedding", "mining": "semi_hard",
+      "pairs.neg_gap": 3, "eval.neg_gap": 3, "tune_fraction": 0.25, "batch_size": 8, "num_steps": 4,
+      "warmup_steps": 1, "log_every": 2, "checkpoint_every": 2, "learning_rate": 0.05, "select.every": 2})
+  seen = {}
+  real = task.select_score
+
+  def score(module, params, config, data):   # the real score, with step 2 made the best
+    seen[len(seen) + 1] = jax.tree.map(np.asarray, params)
+    return real(module, params, config, data) + (10.0 if len(seen) == 1 else 0.0)
+  monkeypatch.setattr(task, "select_score", score)
+  work = str(tmp_path / "run")
+  train_and_evaluate(config, work, progress=False)
+  assert selection.load(work, "ap").best_step == 2
+  loaded = lcd_jax.load(work).variables["params"]
+  jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), y), loaded, seen[1])
+  assert any(not np.array_equal(np.asarray(x), y) for x, y in zip(jax.tree.leaves(loaded), jax.tree.leaves(seen[2])))

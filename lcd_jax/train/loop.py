@@ -24,7 +24,7 @@ from lcd_jax import checkpoint
 from lcd_jax.config_utils import placeholder_free
 from lcd_jax.errors import LcdError, require
 from lcd_jax.io_utils import atomic_write_json, atomic_write_text
-from lcd_jax.train import tasks
+from lcd_jax.train import selection, tasks
 from lcd_jax.train.state import TrainState, learning_rate_schedule, make_optimizer
 from lcd_jax.train.step import jit_data_parallel_train_step, jit_train_step
 
@@ -129,6 +129,10 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
   metrics_path = os.path.join(workdir, "metrics.jsonl")
   _rewind_metrics(metrics_path, start)
 
+  # Checkpoint selection on a held-out slice (train/selection.py), for tasks that can score one.
+  select_every = int(config.select.every) if "select" in config and hasattr(task, "select_score") else 0
+  selecting = select_every > 0
+  chosen = selection.load(workdir, str(config.select.metric)) if selecting else None
   step_fn = make_step(task, module, config, mesh)
   schedule = learning_rate_schedule(config)
   end = int(config.num_steps) if stop_at_step is None else min(int(config.num_steps), int(stop_at_step))
@@ -171,10 +175,18 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
           train_seconds += dt
           pending.append((step, metrics, dt, images_since))
           t0, images_since = time.perf_counter(), 0
-        if step == int(config.num_steps) and hasattr(task, "after_training"):
-          # Parameters fitted once training is done (e.g. whitening maps), in the final checkpoint.
-          fitted = task.after_training(module, jax.device_get(state.params), config, data)
-          state = state.replace(params=jax.device_put(fitted, replicated))
+        if selecting and (step % select_every == 0 or step == int(config.num_steps)):
+          params = jax.device_get(state.params)
+          chosen = selection.record(workdir, chosen, step, task.select_score(module, params, config, data), params)
+        if step == int(config.num_steps):
+          if selecting and chosen.best_step != step:
+            # The model is the best-scoring step's parameters, not the last step's.
+            best = selection.best_params(workdir, chosen, jax.device_get(state.params))
+            state = state.replace(params=jax.device_put(best, replicated))
+          if hasattr(task, "after_training"):
+            # Parameters fitted once training is done (e.g. whitening maps), in the final checkpoint.
+            fitted = task.after_training(module, jax.device_get(state.params), config, data)
+            state = state.replace(params=jax.device_put(fitted, replicated))
         checkpointing = step % int(config.checkpoint_every) == 0 or step == end
         # Every line up to a checkpoint is written before it, so a resume never lacks one.
         write_logs(log, wait=checkpointing)
@@ -197,5 +209,7 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
     params = jax.device_get(state.params)
     summary.update(task.finish(module, params, config, data, workdir) or {})
     summary["train_seconds_last_run"] = train_seconds
+    if selecting:
+      summary.update(selected_step=chosen.best_step, selection_metric=chosen.metric)
     atomic_write_json(os.path.join(workdir, "train_summary.json"), summary)
   return TrainResult(workdir=workdir, params=jax.device_get(state.params), summary=summary)

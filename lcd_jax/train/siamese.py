@@ -32,6 +32,7 @@ from lcd_jax.io_utils import atomic_write_json
 from lcd_jax.models import to_model_input
 
 INITS = ("scratch", "autoencoder")
+SELECT_METRICS = ("r_at_1", "r_at_100p", "ap")
 PRETRAIN_SUBDIR = "pretrain"
 
 
@@ -48,6 +49,12 @@ def _check(config) -> None:
           f"config.mining={config.mining!r}: use one of {', '.join(losses.MINING)}")
   require(config.init in INITS, f"config.init={config.init!r}: use one of {', '.join(INITS)}")
   require(0.0 <= float(config.tune_fraction) < 1.0, f"config.tune_fraction={config.tune_fraction}: must be in [0, 1)")
+  require(int(config.select.every) >= 0 and config.select.metric in SELECT_METRICS,
+          f"config.select.every={config.select.every}, metric={config.select.metric!r}: use every >= 0 steps "
+          f"(0 = off) and a metric of {', '.join(SELECT_METRICS)}")
+  require(int(config.select.every) == 0 or float(config.tune_fraction) > 0,
+          f"config.select.every={config.select.every} picks a step on the tune slice: set "
+          "--config.tune_fraction (e.g. 0.1) to hold one out of the training split")
   if config.loss == "triplet":
     k = int(config.pairs.per_group)
     require(k >= 2 and int(config.batch_size) % k == 0,
@@ -292,13 +299,17 @@ def _scalars(d: dict) -> dict:
           for k, v in d.items() if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)}
 
 
-def evaluate(model, dataset: Dataset, config) -> dict:
-  """Protocol metrics (R@1, R@100P, AP) and pair metrics of a trained Siamese `model` on `dataset`."""
-  from lcd_jax.eval import protocol
+def _similarity(model, dataset: Dataset, config) -> np.ndarray:
   bs = int(config.eval.batch_size)
   db = model.describe(dataset.frames, batch_size=bs)
   q = db if dataset.queries is None else model.describe(dataset.queries, batch_size=bs)
-  S = model.similarity(q, db)
+  return model.similarity(q, db)
+
+
+def evaluate(model, dataset: Dataset, config) -> dict:
+  """Protocol metrics (R@1, R@100P, AP) and pair metrics of a trained Siamese `model` on `dataset`."""
+  from lcd_jax.eval import protocol
+  S = _similarity(model, dataset, config)
   place = _scalars(protocol.evaluate_similarity(S, dataset))
   in_seq = dataset.protocol == IN_SEQUENCE
   pairs, labels = protocol.balanced_pairs(dataset.gt, neg_gap=int(config.eval.neg_gap), in_sequence=in_seq,
@@ -323,6 +334,16 @@ def _mean_metrics(runs: list[dict]) -> dict:
   return {"dataset": mixture.SEPARATOR.join(r["dataset"] for r in runs), "protocol_name": "mean of parts",
           "protocol": mean("protocol"), "pairs": mean("pairs"), "threshold_rule": runs[0]["threshold_rule"],
           "parts": runs}
+
+
+def select_score(module, params, config, data) -> float:
+  """`config.select.metric` on the tune slice (the mean over its parts), for `train/selection.py`."""
+  from lcd_jax.api import Model
+  from lcd_jax.eval import protocol
+  model = Model(config=config, module=module, variables={"params": params})
+  metric = str(config.select.metric)
+  return float(np.mean([protocol.evaluate_similarity(_similarity(model, ds, config), ds)[metric]
+                        for ds in data["tune"]]))
 
 
 def finish(module, params, config, data, workdir):
