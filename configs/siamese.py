@@ -20,8 +20,9 @@ def get_config() -> ml_collections.ConfigDict:
   c.split = "train"                         # train = all but the last fifth (held out for validation)
   c.tune_fraction = 0.0                     # > 0: also hold the last part of the train split out, and score it
   c.select = ml_collections.ConfigDict()
-  c.select.every = 0                        # > 0 (needs tune_fraction): score the tune slice every N steps;
-  c.select.metric = "ap"                    # the model is the step with the best r_at_1 | r_at_100p | ap there
+  c.select.every = 0                        # > 0: score held-out data every N steps; the model is the best step
+  c.select.metric = "ap"                    # by r_at_1 | r_at_100p | ap there
+  c.select.data = ""                        # held-out dataset spec(s) to score ("": the tune slice)
   c.seed = 0
 
   c.model = ml_collections.ConfigDict()

@@ -504,6 +504,16 @@ def test_checkpoint_selection_keeps_the_step_best_on_the_tune_slice(tmp_path):
   jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)), a, b)
   with pytest.raises(LcdError, match="tune_fraction"):
     train_and_evaluate(apply_overrides(config, {"tune_fraction": 0.0}), str(tmp_path / "bad"), progress=False)
+  no_loops = "synthetic:frames=300,seed=1,blocks=2,loops=3,speed=0.5,size=32x64,exclude=20"
+  with pytest.raises(LcdError, match="no tune slice .* has a loop closure"):
+    train_and_evaluate(apply_overrides(config, {"data": no_loops, "tune_fraction": 0.05}), str(tmp_path / "bad2"),
+                       progress=False)
+  assert not os.path.exists(tmp_path / "bad2")   # refused before anything was written
+  # Held-out data of its own instead of a tune slice: scored, and the same step rule.
+  other = str(tmp_path / "other")
+  train_and_evaluate(apply_overrides(config, {"tune_fraction": 0.0, "select.data": f"nordland:{data},split=val"}),
+                     other, progress=False)
+  assert sorted(selection.load(other, "ap").scores) == [2, 4, 6]
 
 
 def test_selection_swaps_in_an_earlier_best_step(tmp_path, monkeypatch):

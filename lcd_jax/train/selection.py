@@ -60,11 +60,11 @@ def load(workdir: str, metric: str) -> Selection:
 
 
 def record(workdir: str, selection: Selection, step: int, score: float, params) -> Selection:
-  """Adds `step`'s score; when it is the best so far its parameters are saved before the JSON that
-  names it (two kept on disk, so a crash in between leaves the previous best loadable)."""
+  """Adds `step`'s score; when it is the best so far (or ties it) its parameters are saved before the
+  JSON that names it (two kept on disk, so a crash in between leaves the previous best loadable)."""
   scores = {**selection.scores, int(step): float(score)}
   best = selection.best_step
-  if best is None or float(score) > selection.best_score:
+  if best is None or float(score) >= selection.best_score:   # ties go to the later, longer-trained step
     mngr = checkpoint.manager(_params_dir(workdir), max_to_keep=2)
     try:
       checkpoint.save(mngr, int(step), params)

@@ -8,8 +8,9 @@ weights of the autoencoder workdir `config.init_from`, or, when that is unset,
 of an autoencoder trained first in `<workdir>/pretrain` (`config.pretrain`).
 `config.tune_fraction` > 0 holds the last part of the training split out of
 training (Siamese and autoencoder alike) and scores it too, for tuning without
-touching the validation split. `finish` scores the validation split:
-`workdir/val_metrics.json` (and `tune_metrics.json`).
+touching the validation split. `config.select.every` > 0 picks the training step that scores
+best on held-out data (`config.select.data`, else the tune slice; `train/selection.py`).
+`finish` scores the validation split: `workdir/val_metrics.json` (and `tune_metrics.json`).
 """
 
 from __future__ import annotations
@@ -52,9 +53,9 @@ def _check(config) -> None:
   require(int(config.select.every) >= 0 and config.select.metric in SELECT_METRICS,
           f"config.select.every={config.select.every}, metric={config.select.metric!r}: use every >= 0 steps "
           f"(0 = off) and a metric of {', '.join(SELECT_METRICS)}")
-  require(int(config.select.every) == 0 or float(config.tune_fraction) > 0,
-          f"config.select.every={config.select.every} picks a step on the tune slice: set "
-          "--config.tune_fraction (e.g. 0.1) to hold one out of the training split")
+  require(int(config.select.every) == 0 or float(config.tune_fraction) > 0 or str(config.select.data),
+          f"config.select.every={config.select.every} picks a step on held-out data: set --config.select.data "
+          "(a dataset spec not trained on) or --config.tune_fraction (e.g. 0.2) to hold a slice of the training split out")
   if config.loss == "triplet":
     k = int(config.pairs.per_group)
     require(k >= 2 and int(config.batch_size) % k == 0,
@@ -89,8 +90,18 @@ def prepare(config):
       for train_ds, _ in split])
   hard = float(config.pairs.hard_fraction)
   neighbours = pair_data.confusable_neighbours(relation, 8) if config.loss == "triplet" and hard > 0 else None
-  tunes = [t for _, t in split if t is not None]
-  return {"relation": relation, "neighbours": neighbours, "train": [d for d, _ in split], "tune": tunes or None}
+  # Only parts whose tune slice revisits a place can score a model.
+  tunes = [t for _, t in split if t is not None and t.gt is not None and t.gt.any()]
+  select = None
+  if int(config.select.every) > 0:
+    where = str(config.select.data)
+    select = [d for d in mixture.load_parts(where) if d.gt is not None and d.gt.any()] if where else tunes
+    require(select, f"config.select.every={config.select.every}: "
+                    + (f"select.data={where} has no loop closure to score" if where else
+                       f"no tune slice of {config.data} has a loop closure (tune_fraction={config.tune_fraction}); "
+                       "raise --config.tune_fraction, train on longer sequences or name held-out --config.select.data"))
+  return {"relation": relation, "neighbours": neighbours, "train": [d for d, _ in split], "tune": tunes or None,
+          "select": select}
 
 
 def init_params(module, rng, config):
@@ -337,13 +348,14 @@ def _mean_metrics(runs: list[dict]) -> dict:
 
 
 def select_score(module, params, config, data) -> float:
-  """`config.select.metric` on the tune slice (the mean over its parts), for `train/selection.py`."""
+  """`config.select.metric` on the held-out selection data (the mean over its parts), for
+  `train/selection.py`: `config.select.data`, or else the tune slice."""
   from lcd_jax.api import Model
   from lcd_jax.eval import protocol
   model = Model(config=config, module=module, variables={"params": params})
   metric = str(config.select.metric)
   return float(np.mean([protocol.evaluate_similarity(_similarity(model, ds, config), ds)[metric]
-                        for ds in data["tune"]]))
+                        for ds in data["select"]]))
 
 
 def finish(module, params, config, data, workdir):
