@@ -447,17 +447,26 @@ def test_sequence_mode_equals_offline_sequence_and_verification(encoder, seq_wor
   with the same score as `lcd eval --seq 5 --verify 3` on the same descriptors."""
   from lcd_jax.detector.evaluate import process_sequence
   from lcd_jax.eval import runner
-  det = LoopDetector({"mode": "sequence", "center": "none", "exclude": 20, "sequence": 5, "verify_top_k": 3,
-                      "threshold": -1e9}, encoder)
+  from lcd_jax.eval.sequence import expected_best
+  cfg = {"mode": "sequence", "center": "none", "exclude": 20, "sequence": 5, "verify_top_k": 3, "threshold": -1e9,
+         "size_correction": False}
+  det = LoopDetector(cfg, encoder)
   online = process_sequence(det, seq_world.frames, progress=False)
   low, _ = encoder.many(seq_world.frames)
-  res, _, skipped = runner.staged_result(low @ low.T, seq_world, runner.Stages(seq=5, verify=3), verbose=False)
+  res, Z, skipped = runner.staged_result(low @ low.T, seq_world, runner.Stages(seq=5, verify=3), verbose=False)
   assert skipped is None and det.geometry_skipped is None
   ok = res["candidates"] >= 0
   assert ok.sum() > 100
   np.testing.assert_array_equal(online.raw_candidates, res["candidates"])
   np.testing.assert_allclose(online.raw_scores[ok], res["scores"][ok], rtol=0, atol=1e-4)
   assert np.all(online.candidates == online.raw_candidates)     # threshold -1e9: every best match is reported
+  # The size correction lowers each query's scores by the expected best of its row, nothing else.
+  corrected = process_sequence(LoopDetector({**cfg, "size_correction": True}, encoder), seq_world.frames,
+                               progress=False)
+  np.testing.assert_array_equal(corrected.raw_candidates, online.raw_candidates)
+  offsets = np.array([expected_best(z[np.isfinite(z)]) for z in Z[ok]])
+  assert np.median(offsets) > 0.5
+  np.testing.assert_allclose(corrected.raw_scores[ok], online.raw_scores[ok] - offsets, rtol=0, atol=1e-4)
 
 
 def test_detector_metrics_rank_every_query_and_report_the_operating_point(encoder, seq_world):
@@ -466,7 +475,7 @@ def test_detector_metrics_rank_every_query_and_report_the_operating_point(encode
   from lcd_jax.detector.evaluate import evaluate_result, metrics_row, process_sequence
   from lcd_jax.eval import protocol, runner
   det = LoopDetector({"mode": "sequence", "center": "none", "exclude": 20, "sequence": 5, "verify_top_k": 3,
-                      "threshold": 2.0}, encoder)
+                      "threshold": 2.0, "size_correction": False}, encoder)
   result = process_sequence(det, seq_world.frames, progress=False)
   m = evaluate_result(result, seq_world, exclude=20, curve=True)
   low, _ = encoder.many(seq_world.frames)

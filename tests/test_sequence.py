@@ -146,3 +146,14 @@ def test_online_rows_equal_the_offline_matcher(length):
     assert not np.isfinite(offline[i, len(row):]).any()
   # the revisit is found: the last query's best match is near frame 49
   assert abs(int(row.argmax()) - 49) <= 2
+
+
+def test_expected_best_makes_the_best_of_unrelated_scores_independent_of_their_number():
+  from lcd_jax.eval.sequence import expected_best
+  rng = np.random.default_rng(0)
+  excess = {n: np.mean([(lambda x: x.max() - expected_best(x))(rng.normal(0.0, 0.6, n)) for _ in range(200)])
+            for n in (100, 1000, 10000)}
+  raw = {n: np.mean([rng.normal(0.0, 0.6, n).max() for _ in range(200)]) for n in (100, 10000)}
+  assert raw[10000] - raw[100] > 0.5                     # uncorrected, the best grows with N
+  assert max(excess.values()) - min(excess.values()) < 0.15 and abs(excess[1000]) < 0.3
+  assert expected_best(np.zeros(0)) == 0.0 and expected_best(np.ones(5)) == 0.0

@@ -29,7 +29,7 @@ from lcd_jax.io_utils import atomic_write_json
 FILE = "detector_calibration.json"
 QUANTILE = 0.99
 MAX_QUERIES = 1500    # per dataset part: enough for a 1% quantile, a few seconds each
-KEYS = ("mode", "sequence", "verify_top_k", "verify_weight", "center", "mask", "fill")
+KEYS = ("mode", "sequence", "verify_top_k", "verify_weight", "size_correction", "center", "mask", "fill")
 
 
 def _settings(config) -> dict:

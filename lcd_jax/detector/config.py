@@ -22,6 +22,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.verify_top_k = 5
   c.verify_weight = 2.0
   c.threshold = 2.5            # z-units; `lcd detect` uses the model's calibrated one (detector_calibration.json)
+  c.size_correction = True     # minus the expected best of N unrelated candidates (the sequence row's spread x
+                               # sqrt(2 ln N)), so a threshold fitted on short sequences holds on long ones
   c.alpha = 0.0                # Data(H): a key frame whose Data(H) similarity >= alpha opens its frame range
   c.beta = 0.6                 # key frames: a frame whose similarity to the reference frame < beta is a new key frame
   c.gamma = 0.4                # Data(L): a frame of an open range with low-dim similarity >= gamma is a loop

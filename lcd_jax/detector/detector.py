@@ -178,6 +178,7 @@ class _Settings:
   verify_top_k: int
   verify_weight: float
   threshold: float
+  size_correction: bool
   geometric: bool
   geometric_required: bool
 
@@ -551,6 +552,8 @@ class LoopDetector:
     match, score, verified = -1, -np.inf, None
     finite = np.flatnonzero(np.isfinite(seq))
     if len(finite):
+      if self._p.size_correction:
+        seq = seq - sequence.expected_best(seq[finite])
       k = min(self._p.verify_top_k, len(finite))
       top = finite[np.argpartition(-seq[finite], k - 1)[:k]]
       top = top[np.argsort(-seq[top], kind="stable")]

@@ -76,6 +76,14 @@ def standardize_row(s_N: np.ndarray) -> np.ndarray:
   return ((s - s.mean()) / (std if std > 1e-6 else np.inf)).astype(np.float32)
 
 
+def expected_best(scores_N: np.ndarray) -> float:
+  """What the best of these N scores would reach by chance: their spread x sqrt(2 ln N), the
+  expected maximum of N Gaussian draws. Subtracted from a query's scores, it makes the scores of
+  queries with no loop nearly independent of how many frames they search."""
+  n = len(scores_N)
+  return float(np.std(scores_N) * np.sqrt(2.0 * np.log(max(n, 2)))) if n else 0.0
+
+
 def online_sequence_row(history: list[np.ndarray], *, in_sequence: bool,
                         params: SequenceParams = SequenceParams()) -> np.ndarray:
   """The newest query's sequence-matched row, from the standardised rows of the last
