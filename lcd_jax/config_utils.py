@@ -94,14 +94,19 @@ def deep_update(dst: dict, src: dict) -> dict:
   return dst
 
 
+def task_defaults_under(saved: dict) -> dict:
+  """A saved config (plain dict) completed with the fields its task's config file has gained
+  since (`configs/<task>.py` stays the one home of every default)."""
+  task = saved.get("task")
+  require(task in TASK_CONFIGS, f"config task={task!r}: use one of {', '.join(TASK_CONFIGS)}")
+  base = placeholder_free(load_module(os.path.join(CONFIGS_DIR, TASK_CONFIGS[task])).get_config())
+  return deep_update(base, saved)
+
+
 def with_task_defaults(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  """A workdir's saved config completed with the fields its task's config file has gained since
-  (`configs/<task>.py` stays the one home of every default)."""
-  require("task" in config and str(config.task) in TASK_CONFIGS,
-          f"config task={config.get('task')!r}: use one of {', '.join(TASK_CONFIGS)}")
-  base = placeholder_free(load_module(os.path.join(CONFIGS_DIR, TASK_CONFIGS[str(config.task)])).get_config())
-  return ml_collections.ConfigDict(deep_update(base, config.to_dict()), type_safe=True)
+  """`task_defaults_under` for a loaded ConfigDict."""
+  return ml_collections.ConfigDict(task_defaults_under(config.to_dict()), type_safe=True)
 
 
 __all__ = ["load_config", "load_module", "apply_overrides", "placeholder_free", "from_json", "deep_update",
-           "with_task_defaults", "CONFIGS_DIR"]
+           "task_defaults_under", "with_task_defaults", "CONFIGS_DIR"]

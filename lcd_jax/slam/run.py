@@ -91,8 +91,9 @@ def write_outputs(out_dir: str, dataset: Dataset, inputs: pipeline.SlamInput, re
     summary.update({"n_loops": len(result.edges), "note": "no ground-truth poses: trajectory errors not computed"})
   summary["n_position_only_loops"] = int(sum(r.kind == "position" for r in result.loops))
   if summary["n_position_only_loops"]:
-    summary["position_only_note"] = ("frames have no depth, so loops carry no relative pose: each is a "
-                                     "position-only edge (the two poses within the proximity sigma)")
+    why = ("frames have no depth, so loops carry no relative pose" if inputs.depth is None else
+           "these loops had too few PnP inliers for a relative pose")
+    summary["position_only_note"] = f"{why}: each is a position-only edge (the two poses within the proximity sigma)"
   atomic_write_text(os.path.join(out_dir, "loops.csv"), _loops_csv(result, true_loops))
   atomic_write_json(os.path.join(out_dir, "slam_metrics.json"), summary)
   fig = figures.trajectory_figure(result, inputs.ground_truth, true_loops, summary, title=dataset.name)

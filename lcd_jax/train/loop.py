@@ -21,7 +21,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
 from lcd_jax import checkpoint
-from lcd_jax.config_utils import placeholder_free
+from lcd_jax.config_utils import TASK_CONFIGS, placeholder_free, task_defaults_under
 from lcd_jax.errors import LcdError, require
 from lcd_jax.io_utils import atomic_write_json, atomic_write_text
 from lcd_jax.train import selection, tasks
@@ -82,6 +82,8 @@ def _check_config(workdir: str, config) -> None:
         previous = json.load(f)
       except json.JSONDecodeError:
         previous = None
+    if previous is not None and previous.get("task") in TASK_CONFIGS:
+      previous = task_defaults_under(previous)   # fields added since it was written take their defaults
     if previous is not None and previous != current:
       changed = sorted(k for k in set(previous) | set(current) if previous.get(k) != current.get(k))
       raise LcdError(f"{path}: this workdir holds a run with a different config (fields {', '.join(changed)}); "
