@@ -7,7 +7,9 @@ Streams a sequence through the online two-tier loop detector (seed 001) built
 on the model of a `lcd train` workdir (autoencoder or Siamese). Writes the
 reported loops as CSV rows `query,match,score,verified` (frame ids; verified is
 1 / 0 with --geometric, empty otherwise). With ground truth, --json writes
-PROTOCOL.md's metrics (method `detector`). Cross-traversal data (Nordland):
+PROTOCOL.md's metrics (method `detector`: every query's best match ranked by its score),
+and the operating point of the reported loops beside them (precision, recall,
+reported_r_at_1 / _r_at_100p / _ap). Cross-traversal data (Nordland):
 the database traversal is streamed into the map, then each query frame is
 looked up; rows then read `query` = query frame, `match` = database frame.
 """
