@@ -1,7 +1,7 @@
 """The sweep runner: one workdir per point, shared autoencoder pretraining, skip on rerun,
 crash reporting, atomic summaries, the CLI. The trainer is injected (a fast
 stand-in that writes what the training loop writes); real training is covered
-by tests/test_siamese.py and the notebook test."""
+by tests/test_siamese.py, the notebook test and one real point below."""
 
 import csv
 import json
@@ -121,3 +121,34 @@ def test_cli_bad_where(tmp_path, capsys):
                "--baselines", "none"])
   assert code == 2
   assert "no sweep point matches" in capsys.readouterr().err
+
+
+def test_one_autoencoder_point_with_the_real_trainer(tmp_path):
+  """An init=autoencoder point trained for real: the shared autoencoder is trained first, the point
+  starts from its encoder, and the summary row is the point's own validation metrics."""
+  import numpy as np
+
+  import lcd_jax
+  data = tiny_nordland(tmp_path / "nord.npz")
+  out = tmp_path / "sweep"
+  tiny = ["--config.model.input_size=(16, 32)", "--config.model.stages=((2,), (4,))", "--config.model.lca_dim=4",
+          "--config.model.hidden=(8, 4, 4)", "--config.model.embed_dim=8", "--config.batch_size=8",
+          "--config.num_steps=4", "--config.warmup_steps=1", "--config.log_every=2", "--config.pairs.neg_gap=3",
+          "--config.eval.neg_gap=3", "--config.pretrain.num_steps=4", "--config.pretrain.warmup_steps=1",
+          "--config.pretrain.batch_size=8", f"--config.data=nordland:{data}"]
+  rows = sweep.run_sweep(ABLATION, str(out), tiny, where={"loss": "contrastive", "init": "autoencoder", "seed": 0},
+                         progress=False, baselines=())
+  (point,) = [r for r in rows if r["status"] == "done"]
+  assert point["overrides"]["init"] == "autoencoder"
+  with open(out / point["name"] / "val_metrics.json") as f:
+    val = json.load(f)
+  assert point["r_at_1"] == pytest.approx(val["protocol"]["r_at_1"]) and point["pair_f1"] == pytest.approx(val["pairs"]["f1"])
+  ae = lcd_jax.load(str(out / "autoencoder")).variables["params"]["encoder"]
+  siam = lcd_jax.load(str(out / point["name"])).variables["params"]["encoder"]
+  moved = [float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(jax_leaves(ae), jax_leaves(siam))]
+  assert 0 < max(moved) < 0.1      # four steps from the autoencoder's encoder
+
+
+def jax_leaves(tree):
+  import jax
+  return jax.tree.leaves(tree)
