@@ -334,7 +334,7 @@ class LoopDetector:
     """Streams one frame: query the map (frames older than the exclusion window), then insert it."""
     image = np.asarray(image)
     require(image.ndim == 2, f"LoopDetector.add: expected one grey (H, W) frame, got shape {image.shape}")
-    image = self._preprocess(image)
+    image = self.prepare_frame(image)
     low_d, high_d = self.encoder.start(image)
     self._flush()   # the previous frame, while this one encodes
     # The first-stage search is queued behind the encoding, before the features come to the host.
@@ -345,14 +345,14 @@ class LoopDetector:
   def insert(self, image, t: int | None = None) -> None:
     """Adds a frame to the map without querying (e.g. the database traversal)."""
     self._flush()
-    image = self._preprocess(np.asarray(image))
+    image = self.prepare_frame(np.asarray(image))
     low, high = self.encoder.one(image)
     self.insert_features(low, high, t, image=image)
 
   def query(self, image) -> Detection | None:
     """Looks a frame up in the whole map without adding it (cross-traversal queries)."""
     self._flush()
-    image = self._preprocess(np.asarray(image))
+    image = self.prepare_frame(np.asarray(image))
     low, high = self.encoder.one(image)
     return self.query_features(low, high, image=image).detection
 
@@ -421,15 +421,16 @@ class LoopDetector:
     if self._p.geometric:
       self._images.append(image)
 
-  # ------------------------------------------------------------------ internals
-
-  def _preprocess(self, image_HxW: np.ndarray) -> np.ndarray:
+  def prepare_frame(self, image_HxW: np.ndarray) -> np.ndarray:
+    """A grey frame as the map stores it: uint8, dynamic objects masked and filled (advances the masker)."""
     require(image_HxW.ndim == 2, f"LoopDetector: expected one grey (H, W) frame, got shape {image_HxW.shape}")
     if image_HxW.dtype != np.uint8:
       a = np.asarray(image_HxW, np.float32)
       image_HxW = np.clip(np.rint(a * 255.0 if a.max() <= 1.0 else a), 0, 255).astype(np.uint8)
     mask = self.masker(image_HxW)
     return masking.fill(image_HxW, mask, self._p.fill)
+
+  # ------------------------------------------------------------------ internals
 
   def _is_keyframe(self, low, high) -> bool:
     """Seed 001, Fig. 2: first frame = key frame; the frame after a key frame = reference;

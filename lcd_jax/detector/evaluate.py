@@ -148,13 +148,13 @@ def process_sequence(detector, frames=None, queries=None, *, features: Features 
 
 
 def _online_add(detector, image, t):
-  image = detector._preprocess(np.asarray(image))
+  image = detector.prepare_frame(np.asarray(image))
   low, high = detector.encoder.one(image)
   return detector.add_features(low, high, t, image=image)
 
 
 def _online_query(detector, image, t):
-  image = detector._preprocess(np.asarray(image))
+  image = detector.prepare_frame(np.asarray(image))
   low, high = detector.encoder.one(image)
   return detector.query_features(low, high, image=image, query_t=t)
 
