@@ -2,7 +2,7 @@
 with HOG, each part whitened on the training pairs.
 
 lcd train --config configs/general_siamese.py --workdir runs/general          # worlds 1-3 (the demo)
-lcd train --config configs/general_siamese.py --workdir runs/general_real --config.num_steps=800 \
+lcd train --config configs/general_siamese.py --workdir runs/general_real --config.num_steps=1600 \
     "--config.data=$WORLDS;nordland:$S/nordland64/nordland64_A.npz;vprbench:$S/sped607,size=74x99"
     # WORLDS as below, S=../shared/datasets: also Nordland A's and SPED's first four fifths
 lcd eval --workdir runs/general --dataset SPEC --seq 10 --verify 5
