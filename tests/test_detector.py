@@ -453,7 +453,8 @@ def test_sequence_mode_equals_offline_sequence_and_verification(encoder, seq_wor
   det = LoopDetector(cfg, encoder)
   online = process_sequence(det, seq_world.frames, progress=False)
   low, _ = encoder.many(seq_world.frames)
-  res, Z, skipped = runner.staged_result(low @ low.T, seq_world, runner.Stages(seq=5, verify=3), verbose=False)
+  res, Z, skipped = runner.staged_result(low @ low.T, seq_world, runner.Stages(seq=5, verify=3, size_correction=False),
+                                         verbose=False)
   assert skipped is None and det.geometry_skipped is None
   ok = res["candidates"] >= 0
   assert ok.sum() > 100
@@ -467,6 +468,10 @@ def test_sequence_mode_equals_offline_sequence_and_verification(encoder, seq_wor
   offsets = np.array([expected_best(z[np.isfinite(z)]) for z in Z[ok]])
   assert np.median(offsets) > 0.5
   np.testing.assert_allclose(corrected.raw_scores[ok], online.raw_scores[ok] - offsets, rtol=0, atol=1e-4)
+  # ... and equals the staged rows with the same correction (`lcd eval --seq --verify`, the default).
+  res_c, _, _ = runner.staged_result(low @ low.T, seq_world, runner.Stages(seq=5, verify=3), verbose=False)
+  np.testing.assert_array_equal(corrected.raw_candidates, res_c["candidates"])
+  np.testing.assert_allclose(corrected.raw_scores[ok], res_c["scores"][ok], rtol=0, atol=1e-4)
 
 
 def test_detector_metrics_rank_every_query_and_report_the_operating_point(encoder, seq_world):
@@ -479,7 +484,8 @@ def test_detector_metrics_rank_every_query_and_report_the_operating_point(encode
   result = process_sequence(det, seq_world.frames, progress=False)
   m = evaluate_result(result, seq_world, exclude=20, curve=True)
   low, _ = encoder.many(seq_world.frames)
-  staged, _, _ = runner.staged_result(low @ low.T, seq_world, runner.Stages(seq=5, verify=3), verbose=False)
+  staged, _, _ = runner.staged_result(low @ low.T, seq_world, runner.Stages(seq=5, verify=3, size_correction=False),
+                                      verbose=False)
   declared = result.candidates >= 0
   assert 0 < declared.sum() < (result.raw_candidates >= 0).sum()   # the threshold drops some best matches
   assert m["r_at_1"] == pytest.approx(staged["r_at_1"]) and m["ap"] == pytest.approx(staged["ap"], abs=1e-3)

@@ -190,8 +190,8 @@ def world():
 
 
 def test_sequence_stage_row_equals_the_recomputed_metrics(world):
-  """Stages(seq=5) adds "hog+seq5", scored exactly as evaluate_similarity(sequence_similarity(S_hog))
-  with the dataset's window, or the overriding --exclude when given."""
+  """Stages(seq=5) adds "hog+seq5", scored exactly as evaluate_similarity of the size-corrected
+  sequence_similarity(S_hog) with the dataset's window, or the overriding --exclude when given."""
   from lcd_jax.eval import baselines, sequence
   S = baselines.make_baseline("hog").similarity(world)
   for exclude in (None, 30):
@@ -200,8 +200,8 @@ def test_sequence_stage_row_equals_the_recomputed_metrics(world):
     rows = report.summary["rows"]
     assert [r["method"] for r in rows] == ["hog", "hog+seq5"]
     assert all(list(r) == SCHEMA_ROW for r in rows) and rows[1]["ms_per_query"] is None
-    Z = sequence.sequence_similarity(S, in_sequence=True, exclude=exclude or world.exclude,
-                                     params=sequence.SequenceParams(length=5))
+    Z = sequence.size_corrected_rows(sequence.sequence_similarity(S, in_sequence=True, exclude=exclude or world.exclude,
+                                                                  params=sequence.SequenceParams(length=5)))
     want = P.evaluate_similarity(Z, world, exclude=exclude)
     got = report.metrics["hog+seq5"]
     np.testing.assert_array_equal(got["candidates"], want["candidates"])

@@ -157,3 +157,16 @@ def test_expected_best_makes_the_best_of_unrelated_scores_independent_of_their_n
   assert raw[10000] - raw[100] > 0.5                     # uncorrected, the best grows with N
   assert max(excess.values()) - min(excess.values()) < 0.15 and abs(excess[1000]) < 0.3
   assert expected_best(np.zeros(0)) == 0.0 and expected_best(np.ones(5)) == 0.0
+
+
+def test_size_corrected_rows_subtract_each_rows_expected_best():
+  from lcd_jax.eval.sequence import expected_best, size_corrected_rows
+  rng = np.random.default_rng(1)
+  Z = rng.normal(size=(5, 40)).astype(np.float32)
+  Z[1, 10:] = np.nan
+  Z[2, :] = -np.inf
+  out = size_corrected_rows(Z)
+  for i in (0, 1, 3):
+    row = Z[i][np.isfinite(Z[i])]
+    np.testing.assert_allclose(out[i][np.isfinite(Z[i])], row - expected_best(row), rtol=1e-5, atol=1e-5)
+  assert np.isnan(out[1, 10:]).all() and np.isneginf(out[2]).all()

@@ -34,6 +34,9 @@ def add_arguments(p):
   p.add_argument("--verify", type=int, default=0, metavar="K",
                  help="also re-rank each query's top K candidates by ORB + RANSAC inliers (0 = off; "
                       "skipped, with the reason in the JSON, for frames under 48 pixels high)")
+  p.add_argument("--no-size-correction", dest="size_correction", action="store_false",
+                 help="staged rows: keep each query's scores as matched, without subtracting the expected "
+                      "best of the frames it searched (the online detector's size_correction)")
   p.add_argument("--vocab", default=None, metavar="SPEC",
                  help="bow: dataset whose images train the vocabulary (default: split=train of --dataset "
                       "when it says split=val, else its database frames)")
@@ -72,7 +75,8 @@ def run(args) -> int:
   require(args.verify >= 0, f"--verify {args.verify}: the number of candidates must be >= 0 (0 = off)")
   report = runner.evaluate(dataset, methods, exclude=args.exclude, tolerance=args.tolerance,
                            timing_queries=args.timing_queries or None,
-                           stages=runner.Stages(seq=args.seq, verify=args.verify))
+                           stages=runner.Stages(seq=args.seq, verify=args.verify,
+                                                size_correction=args.size_correction))
   print(runner.format_table(report.summary))
   if args.json:
     for path in runner.write_outputs(report, dataset, args.json):

@@ -112,11 +112,13 @@ class EvalReport:
 
 @dataclasses.dataclass(frozen=True)
 class Stages:
-  """What runs after a method's similarity: sequence matching (length > 1) and geometric
-  re-ranking of each query's top `verify` candidates (0 = off)."""
+  """What runs after a method's similarity: sequence matching (length > 1), each query's scores
+  corrected for the number of frames it searched (`sequence.size_corrected_rows`, as the online
+  detector does), and geometric re-ranking of each query's top `verify` candidates (0 = off)."""
   seq: int = 1
   verify: int = 0
   verify_weight: float = 2.0
+  size_correction: bool = True
 
   @property
   def active(self) -> bool:
@@ -135,6 +137,8 @@ def staged_result(S_MxN: np.ndarray, dataset: Dataset, stages: Stages, *, exclud
   w = protocol.effective_exclude(dataset, exclude) if in_seq else None
   Z = sequence.sequence_similarity(S_MxN, in_sequence=in_seq, exclude=w,
                                    params=sequence.SequenceParams(length=stages.seq))
+  if stages.size_correction:
+    Z = sequence.size_corrected_rows(Z)
   skipped = None
   if stages.verify > 0:
     ok, skipped = geometry.usable(dataset.image_size)
