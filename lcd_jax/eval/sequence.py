@@ -86,14 +86,11 @@ def expected_best(scores_N: np.ndarray) -> float:
 
 def size_corrected_rows(Z_MxN: np.ndarray) -> np.ndarray:
   """Each row minus `expected_best` of its finite entries (NaN / -inf entries stay missing)."""
-  Z = np.asarray(Z_MxN, np.float32)
-  ok = np.isfinite(Z)
-  n = ok.sum(axis=1)
-  with np.errstate(invalid="ignore"):
-    mean = np.where(ok, Z, 0.0).sum(axis=1) / np.maximum(n, 1)
-    std = np.sqrt(np.where(ok, (Z - mean[:, None]) ** 2, 0.0).sum(axis=1) / np.maximum(n, 1))
-  offset = np.where(n > 0, std * np.sqrt(2.0 * np.log(np.maximum(n, 2))), 0.0).astype(np.float32)
-  return Z - offset[:, None]
+  Z = np.array(Z_MxN, np.float32)
+  for row in Z:
+    ok = np.isfinite(row)
+    row[ok] -= expected_best(row[ok])
+  return Z
 
 
 def online_sequence_row(history: list[np.ndarray], *, in_sequence: bool,
