@@ -7,9 +7,12 @@ import csv
 import json
 import os
 
+import jax
+import numpy as np
 import pytest
 from PIL import Image
 
+import lcd_jax
 from lcd_jax import sweep
 from lcd_jax.errors import LcdError
 from tests.conftest import tiny_nordland
@@ -126,9 +129,6 @@ def test_cli_bad_where(tmp_path, capsys):
 def test_one_autoencoder_point_with_the_real_trainer(tmp_path):
   """An init=autoencoder point trained for real: the shared autoencoder is trained first, the point
   starts from its encoder, and the summary row is the point's own validation metrics."""
-  import numpy as np
-
-  import lcd_jax
   data = tiny_nordland(tmp_path / "nord.npz")
   out = tmp_path / "sweep"
   tiny = ["--config.model.input_size=(16, 32)", "--config.model.stages=((2,), (4,))", "--config.model.lca_dim=4",
@@ -145,10 +145,5 @@ def test_one_autoencoder_point_with_the_real_trainer(tmp_path):
   assert point["r_at_1"] == pytest.approx(val["protocol"]["r_at_1"]) and point["pair_f1"] == pytest.approx(val["pairs"]["f1"])
   ae = lcd_jax.load(str(out / "autoencoder")).variables["params"]["encoder"]
   siam = lcd_jax.load(str(out / point["name"])).variables["params"]["encoder"]
-  moved = [float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(jax_leaves(ae), jax_leaves(siam))]
+  moved = [float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(jax.tree.leaves(ae), jax.tree.leaves(siam))]
   assert 0 < max(moved) < 0.1      # four steps from the autoencoder's encoder
-
-
-def jax_leaves(tree):
-  import jax
-  return jax.tree.leaves(tree)

@@ -182,8 +182,9 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
           chosen = selection.record(workdir, chosen, step, task.select_score(module, params, config, data), params)
         if step == int(config.num_steps):
           if selecting and chosen.best_step != step:
-            # The model is the best-scoring step's parameters, not the last step's.
-            best = selection.best_params(workdir, chosen, jax.device_get(state.params))
+            # The model is the best-scoring step's parameters, not the last step's (`params`: this
+            # step's, fetched to score it just above).
+            best = selection.best_params(workdir, chosen, params)
             state = state.replace(params=jax.device_put(best, replicated))
           if hasattr(task, "after_training"):
             # Parameters fitted once training is done (e.g. whitening maps), in the final checkpoint.
