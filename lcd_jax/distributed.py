@@ -43,7 +43,7 @@ def maybe_initialize_distributed(environ=None) -> bool:
 def use_every_core(divides: int | None = None, environ=None) -> int:
   """One XLA CPU device per core, set before the backend starts, so that data-parallel code
   (`lcd_jax.api.data_parallel`, the autoencoder's `shard_map` train step) uses the whole CPU: XLA
-  runs the fast path's loops on one thread per device. With `divides`, the count is the largest
+  runs the CPU kernels' loops on one thread per device. With `divides`, the count is the largest
   that divides it (a batch split evenly). An explicit device count in XLA_FLAGS is left alone, and
   the flag only concerns the CPU platform (a GPU machine is unaffected). Returns the count set (0:
   none set)."""

@@ -1,4 +1,4 @@
-"""A real interrupt: `lcd train` (a Siamese run, augmented, on the fast conv path) gets SIGINT
+"""A real interrupt: `lcd train` (a Siamese run, augmented, on the CPU kernels) gets SIGINT
 mid-run, checkpoints, and the same command resumes to parameters bit-equal to an
 uninterrupted run. And a real crash: a process killed (SIGKILL) in the middle of saving its
 checkpoint or its map leaves the previous one loadable."""
@@ -21,7 +21,7 @@ from lcd_jax import checkpoint
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORLD = "synthetic:frames=240,blocks=2,loops=1,speed=0.5,size=96x96,exclude=20"
-# 96 x 96 inputs and narrow stages: impl="auto" takes the fast conv path.
+# 96 x 96 inputs and narrow stages: backend="auto" takes the CPU kernels.
 OVERRIDES = {
     "data": WORLD, "model.input_size": "(96, 96)", "model.stages": "((2,), (4,))", "model.lca_dim": "4",
     "model.head": "embedding", "model.embed_dim": "8", "loss": "triplet", "margin": "0.3", "batch_size": "8",
@@ -51,8 +51,8 @@ def _logged_steps(workdir: str) -> list[int]:
 
 
 def test_sigint_then_resume_is_bit_equal_to_an_uninterrupted_run(tmp_path):
-  from lcd_jax.models.deconvnet import use_fast
-  assert use_fast("auto", ((2,), (4,)), (96, 96))
+  from lcd_jax import ops
+  assert ops.backend("auto", ((2,), (4,)), (96, 96)) is ops.cpu
   full, split = str(tmp_path / "full"), str(tmp_path / "split")
   env = _cache_env(tmp_path)
   subprocess.run(_train_command(full), cwd=REPO, env=env, check=True, capture_output=True, timeout=300)

@@ -56,7 +56,7 @@ def test_decoder_unpools_to_encoder_switch_positions(default_model):
   x = jax.random.uniform(jax.random.key(2), (1, 96, 336, 1))
   _, inter = module.apply(variables, x)
   # unpool1 may be nonzero only where pool-3's switches point.
-  from lcd_jax.models.switch_pool import unpool
+  from lcd_jax.ops.xla import unpool
   allowed = np.asarray(unpool(jnp.ones_like(inter["lca_dec"]), inter["switches"][2])) > 0
   assert np.all(np.asarray(inter["unpool1"])[~allowed] == 0)
 

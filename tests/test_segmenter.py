@@ -46,7 +46,7 @@ def test_build_and_shapes():
 def test_decoder_routes_through_the_switches():
   """With every weight positive, an unpooled map is nonzero only at switch positions, so the
   logits of a one-hot input depend on where the pool maxima were."""
-  from lcd_jax.models.switch_pool import max_pool_with_switches, unpool
+  from lcd_jax.ops.xla import max_pool_with_switches, unpool
   x = jax.random.uniform(jax.random.key(3), (1, 8, 8, 2))
   p, sw = max_pool_with_switches(x)
   up = unpool(p, sw)

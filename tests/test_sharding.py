@@ -1,6 +1,6 @@
 """Data parallelism on 4 (fake CPU) devices: one autoencoder train step over the train loop's
-`data_mesh()` equals the same step on 1 device, for the plain model as one partitioned jit and
-for the fast model as the loop's `shard_map` step; ExactIndex
+`data_mesh()` equals the same step on 1 device, for the XLA-backend model as one partitioned jit and
+for the CPU-kernel model as the loop's `shard_map` step; ExactIndex
 search sharded over the 4 devices equals brute force; the LCD_DISTRIBUTED start-up hook.
 
 Each check runs in a subprocess, because the device count is fixed when JAX starts."""
@@ -53,12 +53,12 @@ one = jax.devices()[0]
 
 
 def setup(impl):
-  module = task.build_model(config).clone(impl=impl, tile=1)   # tile 1: 8 tiles, 2 per device
+  module = task.build_model(config).clone(backend=impl, tile=1)   # tile 1: 8 tiles, 2 per device
   return module, jit_train_step(task.loss_fn(module, config))
 
 
-# The reference: the plain model's step on 1 device (the fast model's equals it: test_fast_encoder).
-module, step = setup("plain")
+# The reference: the XLA-backend model's step on 1 device (the CPU kernels' equals it: test_cpu_kernels).
+module, step = setup("xla")
 shapes = jax.eval_shape(module.init, jax.random.key(0), jnp.zeros((1, 16, 40, 1)))["params"]
 params = jax.tree.map(lambda a: rng.standard_normal(a.shape).astype(np.float32) * 0.3, shapes)
 state = TrainState.create(apply_fn=module.apply, params=params, tx=make_optimizer(config))
@@ -66,11 +66,11 @@ state = jax.tree.map(np.asarray, state)   # host copy: the step donates what it 
 s1, m1 = step(jax.device_put(state, one), jax.device_put(batch, one), key)
 p1 = jax.device_get(s1.params)
 out = {}
-# On 4 devices: the plain model through one partitioned jit (what GPUs and TPUs run), the fast one
+# On 4 devices: the XLA-backend model through one partitioned jit (what GPUs and TPUs run), the CPU-kernel one
 # through the loop's shard_map step (what CPUs run).
-for impl in ("plain", "fast"):
+for impl in ("xla", "cpu"):
   module, step = setup(impl)
-  if impl == "plain":
+  if impl == "xla":
     s4, m4 = step(jax.device_put(state, rep), b4, key)
   else:
     dp_step = loop.make_step(task, module, config, mesh)   # the autoencoder's loss is a mean: shard_map
@@ -94,7 +94,7 @@ def test_one_train_step_on_4_devices_equals_1_device():
   for impl, r in out.items():
     assert r["batch_devices"] == 4 and r["state_devices"] == 4 and r["state_replicated"], (impl, r)
     assert r["moved"] > 0, f"{impl}: the step did not change the parameters"
-    # plain: one partitioned jit; fast: shard_map (each device its 2 images, pmean of the gradients).
+    # xla: one partitioned jit; cpu: shard_map (each device its 2 images, pmean of the gradients).
     assert abs(r["loss4"] - r["loss1"]) <= 1e-5 * max(1.0, abs(r["loss1"])), (impl, r)
     assert abs(r["grad_norm4"] - r["grad_norm1"]) <= 1e-4 * r["grad_norm1"], (impl, r)
     assert r["param_rel_diff"] < 1e-5, (impl, r)
@@ -181,8 +181,8 @@ from lcd_jax.models.deconvnet import DeconvNetAE
 
 assert jax.device_count() == 4, jax.devices()
 out = {}
-for impl in ("plain", "fast"):
-  module = DeconvNetAE(input_size=(16, 40), lca_dim=6, impl=impl, tile=1)
+for impl in ("xla", "cpu"):
+  module = DeconvNetAE(input_size=(16, 40), lca_dim=6, backend=impl, tile=1)
   shapes = jax.eval_shape(module.init, jax.random.key(0), jnp.zeros((1, 16, 40, 1)))
   rng = np.random.default_rng(0)
   variables = jax.tree.map(lambda a: rng.standard_normal(a.shape).astype(np.float32) * 0.3, shapes)

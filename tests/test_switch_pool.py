@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lcd_jax.models.switch_pool import max_pool_with_switches, unpool
+from lcd_jax.ops.xla import max_pool_with_switches, unpool
 
 
 def test_pool_matches_reference_max():

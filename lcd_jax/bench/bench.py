@@ -115,7 +115,7 @@ def encode(ctx: Context) -> dict:
   module, variables = ctx.model()
   images = _images(ENCODE_BATCH)
   fast = jax.jit(lambda v, x: lcd_jax.encode(module, v, x))
-  plain_module = module.clone(impl="plain")
+  plain_module = module.clone(backend="xla")
   plain = jax.jit(lambda v, x: lcd_jax.encode(plain_module, v, x))
   one = images[:1]
   z = np.asarray(fast(variables, images))                   # compile + warm up

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 
 from lcd_jax.errors import LcdError
 from lcd_jax.models.deconvnet import DeconvNetAE
-from lcd_jax.models.switch_pool import max_pool_with_switches, unpool
+from lcd_jax.ops.xla import max_pool_with_switches, unpool
 
 
 def _tuple2(v):

@@ -12,14 +12,12 @@ each conv's input width). LCA = a fully connected map per channel from its
 h x w plane to `lca_dim` values (and back in the decoder).
 Arrays are NHWC; the table's C x H x W is (H, W, C) here.
 
-`impl` picks how the 3x3 convs and the switch pooling run: "plain" (`nn.Conv`,
-`nn.ConvTranspose`, `switch_pool`), "fast" (`fast_conv`: channel-major,
-batch-minor shifted-slice convs in batch tiles, ~8x faster encoding and ~4x
-faster training on CPU at 96x336) or "auto" (fast for narrow convs on images of
-at least 96x96 pixels, see `fast_conv.fast_is_better`: the fast path takes ~5 s
-longer to compile, which small test-size images do not win back). Both create
-the same parameter tree and compute the same function up to float summation
-order (tests/test_fast_encoder.py).
+`backend` picks how the 3x3 convs and the switch pooling run (`lcd_jax.ops`): "xla" (lax's
+convolution, NHWC: GPUs, TPUs, wide convs), "cpu" (the CPU kernels: channel-major, batch-minor
+tiles, ~8x faster encoding and ~3x faster training on CPU at 96x336) or "auto" (the CPU kernels
+for narrow convs on images of at least 96x96 pixels, `ops.cpu_kernels_pay`). The network below
+is written once over a backend: the same parameter tree and the same function up to float
+summation order with either (tests/test_cpu_kernels.py).
 """
 
 from __future__ import annotations
@@ -31,31 +29,18 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from lcd_jax.models import fast_conv
-from lcd_jax.models.switch_pool import max_pool_with_switches, unpool
-
-IMPLS = ("auto", "fast", "plain")
-
-
-ACTIVATIONS = {"elu": nn.elu, "relu": nn.relu, "leaky_relu": lambda x: nn.leaky_relu(x, 0.1)}
+from lcd_jax import ops
 
 
 def activation_fn(name: str):
-  if name not in ACTIVATIONS:
-    raise ValueError(f"activation {name!r}: use one of {', '.join(ACTIVATIONS)}")
-  return ACTIVATIONS[name]
-
-
-def use_fast(impl: str, stages, image_hw) -> bool:
-  """Whether `impl` runs the fast path for these stages and input size (H, W)."""
-  if impl not in IMPLS:
-    raise ValueError(f"impl {impl!r}: use one of {', '.join(IMPLS)}")
-  return impl == "fast" or (impl == "auto" and fast_conv.fast_is_better(stages, image_hw))
+  """The activation `name` as the XLA backend applies it (for layers outside the conv stages)."""
+  ops.check_activation(name)
+  return ops.xla.ACTIVATIONS[name]
 
 
 class ConvParams(nn.Module):
   """The parameters of `nn.Conv(features, (3, 3))` / `nn.ConvTranspose` (same names, shapes,
-  initialisers and RNG use), for the fast path, which applies them itself."""
+  initialisers and RNG use), which the ops backend applies."""
   features: int
   in_features: int
 
@@ -84,107 +69,101 @@ class ChannelwiseDense(nn.Module):
     return jnp.einsum("bpc,cpk->bck", x_BxPxC, kernel) + bias
 
 
+def encoder_stages(backend, convs, stages, activation: str, x_BxHxWxC: jax.Array, _=None):
+  """Conv stages, each ending in a switch pool, on one batch tile of the backend: (NHWC maps
+  conv{n}, pool{s} and "switches" (NHWC int8), the switches in the backend's layout). Maps that
+  nobody reads are dropped by XLA; the CPU kernels' fused conv + pool then skips the full-size map."""
+  maps, switches = {}, []
+  x = backend.enter(x_BxHxWxC)
+  n = 0
+  for s, widths in enumerate(stages):
+    for j in range(len(widths)):
+      kernel, bias = convs[n]
+      n += 1
+      y = backend.conv(x, kernel, bias, activation)
+      maps[f"conv{n}"] = backend.leave(y)
+      if j + 1 < len(widths):
+        x = y
+      else:
+        x, sw = backend.conv_pool(x, kernel, bias, activation)
+        switches.append(sw)
+        maps[f"pool{s + 1}"] = backend.leave(x)
+  maps["switches"] = tuple(backend.leave_switches(sw) for sw in switches)
+  return maps, tuple(switches)
+
+
+def decoder_stages(backend, deconvs, stages, activation: str, x_BxhxwxC: jax.Array, switches):
+  """Unpool + 3x3 convs mirroring `encoder_stages` on one batch tile; the last conv has no
+  activation. switches: the encoder's, in the backend's layout. Returns (NHWC maps, None)."""
+  maps = {}
+  x = backend.enter(x_BxhxwxC)
+  j = 0
+  for s in reversed(range(len(stages))):
+    x = backend.unpool(x, switches[s])
+    maps[f"unpool{len(stages) - s}"] = backend.leave(x)
+    for _ in stages[s]:
+      kernel, bias = deconvs[j]
+      j += 1
+      x = backend.conv(x, kernel, bias, activation if j < len(deconvs) else None)
+      maps[f"deconv{j}"] = backend.leave(x)
+  return maps, None
+
+
 class Encoder(nn.Module):
-  """Conv stages with switch pooling, then the LCA encoder. Returns (code_BxCxK, intermediates)."""
+  """Conv stages with switch pooling, then the LCA encoder. Returns (code_BxCxK, intermediates):
+  the NHWC maps, "pre_lca", "code", "switches" (NHWC) and "routing" (the switches in the
+  backend's layout, for `Decoder`)."""
   stages: Sequence[Sequence[int]] = ((2, 3), (5, 8), (5,))
   lca_dim: int = 40
   activation: str = "elu"
-  impl: str = "auto"   # auto | fast | plain (see the module docstring)
-  tile: int = 16       # fast path: images per batch tile
+  backend: str = "auto"   # auto | cpu | xla (see the module docstring)
+  tile: int = 16          # CPU kernels: images per batch tile
 
   @nn.compact
-  def __call__(self, x_BxHxWx1: jax.Array, tile: int | None = None, maps: bool = True):
-    """tile: the fast path's batch tile for this call (default `self.tile`; the same function).
-    maps=False: only "pre_lca" and "code" in the intermediates (the fast path then encodes a batch
-    of several tiles through `fast_conv.encode_last_pool`: 7.4 vs 6.2x PyTorch's encode, 2026-12-16)."""
-    act = activation_fn(self.activation)
-    tile = tile or self.tile
-    fast = use_fast(self.impl, self.stages, x_BxHxWx1.shape[1:3])
-    if fast:
-      convs = [ConvParams(co, ci, name=f"conv{n + 1}")()
-               for n, (ci, co) in enumerate(fast_conv.conv_widths(self.stages, x_BxHxWx1.shape[-1]))]
-    if fast and not maps and x_BxHxWx1.shape[0] > tile:
-      inter, switches = {}, []
-      x = fast_conv.encode_last_pool(convs, self.stages, self.activation, x_BxHxWx1, tile)
-    elif fast:
-      inter, tiles = fast_conv.tiled(
-          lambda x_b, _: fast_conv.encoder_tile(convs, self.stages, self.activation, x_b), tile, x_BxHxWx1)
-      switches = list(inter.pop("switches"))
-      # The same switches, still in the fast path's per-tile layout: the fast decoder takes these
-      # directly (transposing int8 switches to NHWC and back cost ~15% of a train step).
-      inter["switch_tiles"] = tiles["switches"]
-      x = inter[f"pool{len(self.stages)}"]
-    else:
-      inter = {}
-      switches = []
-      x = x_BxHxWx1
-      n = 0
-      for s, widths in enumerate(self.stages):
-        for width in widths:
-          n += 1
-          x = act(nn.Conv(width, (3, 3), padding=1, name=f"conv{n}")(x))
-          inter[f"conv{n}"] = x
-        x, sw = max_pool_with_switches(x)
-        switches.append(sw)
-        inter[f"pool{s + 1}"] = x
+  def __call__(self, x_BxHxWxC: jax.Array, tile: int | None = None):
+    """tile: the CPU kernels' batch tile for this call (default `self.tile`; the same function)."""
+    ops.check_activation(self.activation)
+    backend = ops.backend(self.backend, self.stages, x_BxHxWxC.shape[1:3])
+    convs = [ConvParams(co, ci, name=f"conv{n + 1}")()
+             for n, (ci, co) in enumerate(ops.conv_widths(self.stages, x_BxHxWxC.shape[-1]))]
+    inter, routing = backend.tiled(
+        functools.partial(encoder_stages, backend, convs, self.stages, self.activation), tile or self.tile, x_BxHxWxC)
+    x = inter[f"pool{len(self.stages)}"]
     inter["pre_lca"] = x  # the high-dimensional feature of the two-tier database
     b, h, w, c = x.shape
     code = ChannelwiseDense(self.lca_dim, name="lca_enc")(x.reshape(b, h * w, c))
     inter["code"] = code
-    inter["switches"] = tuple(switches)
+    inter["routing"] = routing
     return code, inter
 
 
 class Decoder(nn.Module):
-  """LCA decoder, then unpool + transposed convs mirroring the encoder.
-
-  switches: the encoder's NHWC "switches"; switch_tiles: the fast encoder's "switch_tiles" (the
-  same switches in its per-tile layout, same tile), which the fast decoder reads directly."""
+  """LCA decoder, then unpool + transposed convs mirroring the encoder (at stride 1 a transposed
+  3x3 conv with SAME padding is a 3x3 cross-correlation). `routing`: the encoder's "routing"."""
   stages: Sequence[Sequence[int]] = ((2, 3), (5, 8), (5,))
   plane_hw: tuple[int, int] = (12, 42)
   out_channels: int = 1
   activation: str = "elu"
-  impl: str = "auto"
+  backend: str = "auto"
   tile: int = 16
 
   @nn.compact
-  def __call__(self, code_BxCxK: jax.Array, switches: Sequence[jax.Array], switch_tiles=None):
-    act = activation_fn(self.activation)
-    inter = {}
+  def __call__(self, code_BxCxK: jax.Array, routing):
     b, c, _ = code_BxCxK.shape
     h, w = self.plane_hw
-    x = act(ChannelwiseDense(h * w, name="lca_dec")(code_BxCxK.transpose(0, 2, 1)))  # (B, C, h*w)
-    x = x.transpose(0, 2, 1).reshape(b, h, w, c)
-    inter["lca_dec"] = x
-    in_widths = [self.out_channels] + [wd for stage in self.stages for wd in stage][:-1]
-    # in_widths[k] is the input width of encoder conv k (0-based): the target of its mirror.
-    conv_index = sum(len(s) for s in self.stages)
+    x = activation_fn(self.activation)(ChannelwiseDense(h * w, name="lca_dec")(code_BxCxK.transpose(0, 2, 1)))
+    x = x.transpose(0, 2, 1).reshape(b, h, w, c)   # (B, C, h*w) -> (B, h, w, C)
     factor = 2 ** len(self.stages)
-    if switch_tiles is not None or use_fast(self.impl, self.stages, (h * factor, w * factor)):
-      deconvs, cur = [], c
-      for k in reversed(range(conv_index)):
-        deconvs.append(ConvParams(in_widths[k], cur, name=f"deconv{len(deconvs) + 1}")())
-        cur = in_widths[k]
-      fn = functools.partial(fast_conv.decoder_tile, deconvs, self.stages, self.activation)
-      if switch_tiles is not None:   # (n_tiles, C, h, w, tile) each
-        maps, _ = fast_conv.tiled(lambda x_b, t: fn((x_b, None), t), self.tile, x,
-                                  {"switches": tuple(switch_tiles)})
-      else:                       # NHWC switches, as the plain encoder returns them
-        maps, _ = fast_conv.tiled(lambda a_b, _: fn(a_b, {}), self.tile, (x, tuple(switches)))
-      inter.update(maps)
-      return maps[f"deconv{conv_index}"], inter
-    n_deconv = 0
-    for s in reversed(range(len(self.stages))):
-      x = unpool(x, switches[s])
-      inter[f"unpool{len(self.stages) - s}"] = x
-      for _ in self.stages[s]:
-        conv_index -= 1
-        n_deconv += 1
-        x = nn.ConvTranspose(in_widths[conv_index], (3, 3), padding="SAME", name=f"deconv{n_deconv}")(x)
-        if conv_index > 0:
-          x = act(x)
-        inter[f"deconv{n_deconv}"] = x
-    return x, inter
+    backend = ops.backend(self.backend, self.stages, (h * factor, w * factor))
+    # Mirror of encoder conv k (0-based) maps back to its input width.
+    in_widths = [ci for ci, _ in ops.conv_widths(self.stages, self.out_channels)]
+    deconvs, cur = [], c
+    for k in reversed(range(len(in_widths))):
+      deconvs.append(ConvParams(in_widths[k], cur, name=f"deconv{len(deconvs) + 1}")())
+      cur = in_widths[k]
+    maps, _ = backend.tiled(functools.partial(decoder_stages, backend, deconvs, self.stages, self.activation),
+                            self.tile, x, routing)
+    return maps[f"deconv{len(deconvs)}"], {"lca_dec": x, **maps}
 
 
 class DeconvNetAE(nn.Module):
@@ -193,8 +172,8 @@ class DeconvNetAE(nn.Module):
   stages: Sequence[Sequence[int]] = ((2, 3), (5, 8), (5,))
   lca_dim: int = 40
   activation: str = "elu"  # the seed names none; ReLU units die in these 2-5 channel layers (measured)
-  impl: str = "auto"       # auto | fast | plain: how the convs run (same parameters, same function)
-  tile: int = 16           # fast path: images per batch tile (training)
+  backend: str = "auto"    # auto | cpu | xla: how the convs run (same parameters, same function)
+  tile: int = 16           # CPU kernels: images per batch tile (training)
   encode_tile: int = 8     # ... when only encoding (features / describe): 6% faster at 96x336, 2% slower to train
 
   def setup(self):
@@ -202,17 +181,17 @@ class DeconvNetAE(nn.Module):
     h, w = self.input_size
     if h % factor or w % factor:
       raise ValueError(f"input size {h}x{w} must be divisible by {factor} ({len(self.stages)} pooling layers)")
-    self.encoder = Encoder(self.stages, self.lca_dim, self.activation, self.impl, self.tile)
-    self.decoder = Decoder(self.stages, (h // factor, w // factor), 1, self.activation, self.impl, self.tile)
+    self.encoder = Encoder(self.stages, self.lca_dim, self.activation, self.backend, self.tile)
+    self.decoder = Decoder(self.stages, (h // factor, w // factor), 1, self.activation, self.backend, self.tile)
 
   def __call__(self, x_BxHxWx1: jax.Array):
     code, enc = self.encoder(x_BxHxWx1)
-    logits, dec = self.decoder(code, enc["switches"], switch_tiles=enc.get("switch_tiles"))
+    logits, dec = self.decoder(code, enc.pop("routing"))
     return nn.sigmoid(logits), {**enc, **dec, "reconstruction": nn.sigmoid(logits)}
 
   def features(self, x_BxHxWx1: jax.Array) -> dict:
     """{"low": L2-normalised LCA code (B, C*K), "high": L2-normalised pre-LCA maps (B, h*w*C)}."""
-    code, enc = self.encoder(x_BxHxWx1, tile=self.encode_tile, maps=False)
+    code, enc = self.encoder(x_BxHxWx1, tile=self.encode_tile)
     b = code.shape[0]
     return {"low": l2_normalize(code.reshape(b, -1)), "high": l2_normalize(enc["pre_lca"].reshape(b, -1))}
 

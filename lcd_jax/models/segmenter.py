@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from lcd_jax.models.deconvnet import l2_normalize
-from lcd_jax.models.switch_pool import max_pool_with_switches, unpool
+from lcd_jax.ops.xla import max_pool_with_switches, unpool
 
 DYNAMIC = 3  # label of moving objects in the procedural world
 

@@ -45,7 +45,7 @@ def data_parallel_train_step(state: TrainState, batch: dict, rng: jax.Array, *, 
   to float summation order (tests/test_sharding.py). A loss that couples the examples of a batch
   (triplet mining, class-weighted means) would change meaning. Randomness (augmentation) is folded
   with the device index, so shares draw differently, not as one device would draw for the batch.
-  On a CPU this is what uses every core: XLA runs the fast path's loops on one thread per device
+  On a CPU this is what uses every core: XLA runs the CPU kernels' loops on one thread per device
   (expose one device per core: XLA_FLAGS=--xla_force_host_platform_device_count=N)."""
   from jax.sharding import PartitionSpec as P
   axis = mesh.axis_names[0]
@@ -56,7 +56,7 @@ def data_parallel_train_step(state: TrainState, batch: dict, rng: jax.Array, *, 
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, key)
     return jax.lax.pmean((loss, aux, grads), axis)
 
-  # check_vma=False: the fast path's custom VJPs return gradients without the varying-axis type.
+  # check_vma=False: the CPU kernels' custom VJPs return gradients without the varying-axis type.
   loss, aux, grads = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(axis)), out_specs=P(),
                                    check_vma=False)(state.params, batch)
   return _update(state, loss, aux, grads)

@@ -1,10 +1,10 @@
-"""The fast DeconvNet path (lcd_jax/models/fast_conv.py) computes the plain Flax model.
+"""The CPU kernels (lcd_jax/ops/cpu) compute what the XLA backend computes.
 
 Same parameter tree and initial values, every intermediate within float32
 tolerance, switches identical (exact ties: first max wins in both), gradients
 within 1e-4 relative, for every activation, batch sizes that need padding to
 whole tiles, other stage widths, and under jit / vmap. If one of these fails
-after a change to fast_conv.py, the fast path no longer computes the same
+after a change to lcd_jax/ops/cpu, the kernels no longer compute the same
 function: fix it, do not loosen the tolerance.
 
 Two window values within float rounding of each other (a "near tie", not an
@@ -18,8 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lcd_jax.models import fast_conv, switch_pool
-from lcd_jax.models.deconvnet import DeconvNetAE, use_fast
+from lcd_jax import ops
+from lcd_jax.ops import cpu, xla
+from lcd_jax.ops.cpu import pool as cpu_pool
+from lcd_jax.ops.cpu.conv import _kernel_and_bias_grad
+from lcd_jax.models.deconvnet import DeconvNetAE
 
 SIZE = (8, 24)
 ATOL = 1e-5
@@ -43,8 +46,8 @@ def _images(n, seed=1, size=SIZE):
 
 
 def _pair(**kw):
-  plain = DeconvNetAE(input_size=kw.pop("input_size", SIZE), impl="plain", **kw)
-  return plain, plain.clone(impl="fast")
+  plain = DeconvNetAE(input_size=kw.pop("input_size", SIZE), backend="xla", **kw)
+  return plain, plain.clone(backend="cpu")
 
 
 def _assert_no_near_ties(inter, stages=((2, 3), (5, 8), (5,))):
@@ -106,7 +109,7 @@ def _loss_and_maps(module):
 
 def test_same_outputs_and_gradients():
   plain, _ = _pair()
-  fast = DeconvNetAE(input_size=SIZE, impl="fast", tile=4)
+  fast = DeconvNetAE(input_size=SIZE, backend="cpu", tile=4)
   x = _images(6)   # two tiles of 4, the second padded
   v = _params(plain)
   (_, out_p), g_p = _loss_and_maps(plain)(v["params"], x)
@@ -120,8 +123,8 @@ def test_same_outputs_and_gradients():
 def test_features_for_every_activation_batch_and_tile(activation, n, tile):
   """Descriptors do not depend on which of two tied elements is the switch (features run with
   the encoding tile: 21 images = two full tiles and a padded one)."""
-  plain = DeconvNetAE(input_size=SIZE, impl="plain", activation=activation)
-  fast = plain.clone(impl="fast", tile=16, encode_tile=tile)
+  plain = DeconvNetAE(input_size=SIZE, backend="xla", activation=activation)
+  fast = plain.clone(backend="cpu", tile=16, encode_tile=tile)
   x = _images(n, seed=n)
   v = _params(plain, seed=n)
   a = jax.jit(lambda v, x: plain.apply(v, x, method="features"))(v, x)
@@ -138,7 +141,7 @@ def test_conv_gradient_for_every_activation(activation):
   act = {"relu": jax.nn.relu, "leaky_relu": lambda y: jax.nn.leaky_relu(y, 0.1), None: lambda y: y}[activation]
   ref = lambda x, k, b: act(jax.lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)),
                                                          dimension_numbers=("CHWN", "HWIO", "CHWN")) + b[:, None, None, None])
-  fast = lambda x, k, b: fast_conv.conv3x3(x, k, b, activation)
+  fast = lambda x, k, b: cpu.conv3x3(x, k, b, activation)
   np.testing.assert_allclose(fast(x, k, b), ref(x, k, b), atol=ATOL)
   g = jnp.asarray(rng.standard_normal((4, 6, 10, 3)).astype(np.float32))
   for a, c in zip(jax.vjp(ref, x, k, b)[1](g), jax.vjp(fast, x, k, b)[1](g)):
@@ -158,17 +161,6 @@ def test_ties_route_like_the_plain_pool():
   _assert_no_near_ties(out_p[1], stages)
   _assert_same_outputs(out_p, out_f)
   _assert_grads_close(g_p, g_f)
-
-
-def test_fast_decoder_takes_nhwc_switches():
-  plain, fast = _pair()
-  x = _images(3)
-  v = _params(plain)
-  code, enc = jax.jit(lambda v, x: plain.apply(v, x, method=lambda m, x: m.encoder(x)))(v, x)
-  dec = lambda m: jax.jit(lambda v, c, s: m.apply(v, c, s, method=lambda m, c, s: m.decoder(c, s))[0])
-  out_p = dec(plain)(v, code, enc["switches"])
-  out_f = dec(fast)(v, code, enc["switches"])
-  np.testing.assert_allclose(out_f, out_p, atol=ATOL)
 
 
 def test_vmap_over_the_fast_encoder():
@@ -192,7 +184,7 @@ def test_conv3x3_and_fused_pool_match_lax():
     return jax.nn.elu(y)
 
   def fast(x_nhwc, k, b):
-    return fast_conv.from_cmajor(fast_conv.conv3x3(fast_conv.to_cmajor(x_nhwc), k, b, "elu"))
+    return cpu.from_cmajor(cpu.conv3x3(cpu.to_cmajor(x_nhwc), k, b, "elu"))
 
   np.testing.assert_allclose(fast(x_nhwc, k, b), ref(x_nhwc, k, b), atol=ATOL)
   g = jnp.asarray(rng.standard_normal((3, 6, 10, 5)).astype(np.float32))
@@ -201,10 +193,10 @@ def test_conv3x3_and_fused_pool_match_lax():
   for a, c in zip(gr, gf):
     np.testing.assert_allclose(c, a, atol=1e-4 * float(jnp.abs(a).max()))
 
-  pooled_ref, sw_ref = switch_pool.max_pool_with_switches(ref(x_nhwc, k, b))
-  pooled, sw = jax.jit(lambda x: fast_conv.conv3x3_pool(fast_conv.to_cmajor(x), k, b, "elu"))(x_nhwc)
-  np.testing.assert_allclose(fast_conv.from_cmajor(pooled), pooled_ref, atol=ATOL)
-  np.testing.assert_array_equal(fast_conv.from_cmajor(sw), sw_ref)
+  pooled_ref, sw_ref = xla.max_pool_with_switches(ref(x_nhwc, k, b))
+  pooled, sw = jax.jit(lambda x: cpu.conv3x3_pool(cpu.to_cmajor(x), k, b, "elu"))(x_nhwc)
+  np.testing.assert_allclose(cpu.from_cmajor(pooled), pooled_ref, atol=ATOL)
+  np.testing.assert_array_equal(cpu.from_cmajor(sw), sw_ref)
 
 
 def test_padded_convs_chain_like_lax():
@@ -223,9 +215,9 @@ def test_padded_convs_chain_like_lax():
     return x
 
   def fast(x, ks, bs):
-    xp = fast_conv._pad_hw(x)
+    xp = cpu.pad_hw(x)
     for k, b in zip(ks, bs):
-      xp = fast_conv.conv3x3_padded(xp, k, b, "elu")
+      xp = cpu.conv3x3_padded(xp, k, b, "elu")
     return xp
 
   yp = jax.jit(fast)(x, ks, bs)
@@ -239,7 +231,7 @@ def test_padded_convs_chain_like_lax():
   for w_, g_ in zip(jax.tree.leaves(want), jax.tree.leaves(got)):
     np.testing.assert_allclose(g_, w_, atol=1e-4 * float(jnp.abs(w_).max()))
   with pytest.raises(ValueError, match="conv3x3_padded takes one"):
-    fast_conv.conv3x3_padded(x[0], ks[0], bs[0], "elu")
+    cpu.conv3x3_padded(x[0], ks[0], bs[0], "elu")
 
 
 @pytest.mark.parametrize("c_in,c_out", [(2, 3), (8, 5), (5, 8), (6, 7)])
@@ -255,7 +247,7 @@ def test_kernel_and_bias_gradient_in_each_form(c_in, c_out):
   conv = lambda k, b: jax.lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)),
                                                    dimension_numbers=("CHWN", "HWIO", "CHWN")) + b[:, None, None, None]
   want_k, want_b = jax.vjp(conv, k, b)[1](g)
-  got_k, got_b = jax.jit(fast_conv._kernel_and_bias_grad)(fast_conv._pad_hw(x), fast_conv._pad_hw(g))
+  got_k, got_b = jax.jit(_kernel_and_bias_grad)(cpu.pad_hw(x), cpu.pad_hw(g))
   np.testing.assert_allclose(got_k, want_k, atol=1e-5 * float(jnp.abs(want_k).max()))
   np.testing.assert_allclose(got_b, want_b, atol=1e-5 * float(jnp.abs(want_b).max()))
 
@@ -263,14 +255,14 @@ def test_kernel_and_bias_gradient_in_each_form(c_in, c_out):
 def test_unpool_and_pool_gradients_match_switch_pool():
   rng = np.random.default_rng(1)
   x = jnp.asarray(rng.integers(0, 3, (2, 6, 8, 3)).astype(np.float32))   # small integers: ties
-  p_ref = lambda x: switch_pool.max_pool_with_switches(x)[0]
-  p_fast = lambda x: fast_conv.from_cmajor(fast_conv.max_pool_with_switches(fast_conv.to_cmajor(x))[0])
+  p_ref = lambda x: xla.max_pool_with_switches(x)[0]
+  p_fast = lambda x: cpu.from_cmajor(cpu_pool.max_pool_with_switches(cpu.to_cmajor(x))[0])
   np.testing.assert_array_equal(p_fast(x), p_ref(x))
   g = jnp.asarray(rng.standard_normal((2, 3, 4, 3)).astype(np.float32))
   np.testing.assert_array_equal(jax.vjp(p_fast, x)[1](g)[0], jax.vjp(p_ref, x)[1](g)[0])
-  sw = switch_pool.max_pool_with_switches(x)[1]
-  u_ref = lambda y: switch_pool.unpool(y, sw)
-  u_fast = lambda y: fast_conv.from_cmajor(fast_conv.unpool(fast_conv.to_cmajor(y), fast_conv.to_cmajor(sw)))
+  sw = xla.max_pool_with_switches(x)[1]
+  u_ref = lambda y: xla.unpool(y, sw)
+  u_fast = lambda y: cpu.from_cmajor(cpu_pool.unpool(cpu.to_cmajor(y), cpu.to_cmajor(sw)))
   np.testing.assert_array_equal(u_fast(g), u_ref(g))
   gu = jnp.asarray(rng.standard_normal((2, 6, 8, 3)).astype(np.float32))
   np.testing.assert_array_equal(jax.vjp(u_fast, g)[1](gu)[0], jax.vjp(u_ref, g)[1](gu)[0])
@@ -278,17 +270,18 @@ def test_unpool_and_pool_gradients_match_switch_pool():
 
 def test_elu_matches_flax_elu():
   x = jnp.asarray(np.concatenate([np.linspace(-120, 8, 20001), -np.logspace(-8, 1, 301)]).astype(np.float32))
-  np.testing.assert_allclose(fast_conv.elu(x), jax.nn.elu(x), atol=2e-7, rtol=0)
-  ga = jax.grad(lambda x: jnp.sum(fast_conv.elu(x)))(x)
+  np.testing.assert_allclose(cpu.elu(x), jax.nn.elu(x), atol=2e-7, rtol=0)
+  ga = jax.grad(lambda x: jnp.sum(cpu.elu(x)))(x)
   gb = jax.grad(lambda x: jnp.sum(jax.nn.elu(x)))(x)
   np.testing.assert_allclose(ga, gb, atol=2e-7, rtol=0)
 
 
 def test_auto_choice():
-  assert use_fast("auto", ((2, 3), (5, 8), (5,)), (96, 336))
-  assert not use_fast("auto", ((2, 3), (5, 8), (5,)), (8, 24))
-  assert not use_fast("auto", ((2, 3), (5, 8), (5,)), (32, 64))      # small: compile time dominates
-  assert not use_fast("auto", ((32,), (64,)), (96, 336))               # wide convs: XLA's own conv
-  assert use_fast("fast", ((32,), (64,)), (8, 8)) and not use_fast("plain", ((2,),), (96, 336))
-  with pytest.raises(ValueError, match="impl"):
-    use_fast("quick", ((2,),), (96, 336))
+  pick = lambda name, stages, hw: ops.backend(name, stages, hw).__name__.rsplit(".", 1)[-1]
+  assert pick("auto", ((2, 3), (5, 8), (5,)), (96, 336)) == "cpu"
+  assert pick("auto", ((2, 3), (5, 8), (5,)), (8, 24)) == "xla"
+  assert pick("auto", ((2, 3), (5, 8), (5,)), (32, 64)) == "xla"      # small: compile time dominates
+  assert pick("auto", ((32,), (64,)), (96, 336)) == "xla"               # wide convs: XLA's own conv
+  assert pick("cpu", ((32,), (64,)), (8, 8)) == "cpu" and pick("xla", ((2,),), (96, 336)) == "xla"
+  with pytest.raises(ValueError, match="ops backend"):
+    ops.backend("quick", ((2,),), (96, 336))
