@@ -107,6 +107,22 @@ def test_detect_default_pipeline_threshold_and_its_source(workdir, tmp_path, cap
   assert row["n_declared"] < 240 - 24
 
 
+def test_detect_matches_single_frames_on_unordered_data(workdir, tmp_path, capsys):
+  """ordered=0: no sequence matching (every query from frame 20, the window, reports its best match),
+  and the JSON says why; the same frames in order use 10-query trajectories (frame 24 on)."""
+  from lcd_jax.eval.sequence import UNORDERED
+  js = str(tmp_path / "m.json")
+  rc = main(["detect", "--workdir", workdir, "--dataset", WORLD + ",ordered=0", "--json", js, "--threshold", "-100",
+             "--no-progress"])
+  row = json.load(open(js))["rows"][0]
+  assert rc == 0 and row["sequence"] == 1 and row["sequence_skipped"] == UNORDERED
+  assert row["n_declared"] == 240 - 20
+  assert UNORDERED in capsys.readouterr().err
+  main(["detect", "--workdir", workdir, "--dataset", WORLD, "--json", js, "--threshold", "-100", "--no-progress"])
+  row = json.load(open(js))["rows"][0]
+  assert row["sequence"] == 10 and row["sequence_skipped"] is None and row["n_declared"] == 240 - 24
+
+
 def test_detect_sweep_prints_table_one(workdir, tmp_path, capsys):
   sweep = tmp_path / "sweep.py"
   sweep.write_text("from lcd_jax.detector.config import default_config\n"

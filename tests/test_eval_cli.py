@@ -1,5 +1,6 @@
 """`evaluate(dataset, methods)` and `lcd eval`: schema, files, errors, the --workdir branch."""
 
+import dataclasses
 import json
 import os
 
@@ -227,6 +228,22 @@ def test_verify_stage_on_small_frames_is_skipped_with_the_reason(world):
   seq_only = runner.evaluate(world, {"hog": runner.baseline_method("hog")}, stages=runner.Stages(seq=5),
                              timing=False, verbose=False).summary["rows"][1]
   assert {k: staged[k] for k in SCHEMA_ROW[1:]} == {k: seq_only[k] for k in SCHEMA_ROW[1:]}
+
+
+def test_sequence_stage_is_skipped_on_unordered_data_with_the_reason(world):
+  """ordered=0 (a set of place pairs): Stages(seq=5) adds no "+seq5" row, the summary says why, and
+  a verification stage runs on the single-frame scores ("+geo3", no "+seq5")."""
+  from lcd_jax.eval import sequence
+  unordered = dataclasses.replace(world, ordered=False)
+  hog = {"hog": runner.baseline_method("hog")}
+  report = runner.evaluate(unordered, hog, stages=runner.Stages(seq=5), timing=False, verbose=False)
+  assert [r["method"] for r in report.summary["rows"]] == ["hog"]
+  assert report.summary["sequence_skipped"] == sequence.UNORDERED
+  rows = runner.evaluate(unordered, hog, stages=runner.Stages(seq=5, verify=3), timing=False,
+                         verbose=False).summary["rows"]
+  assert [r["method"] for r in rows] == ["hog", "hog+geo3"]
+  assert "sequence_skipped" not in runner.evaluate(world, hog, stages=runner.Stages(seq=5), timing=False,
+                                                   verbose=False).summary
 
 
 @pytest.fixture

@@ -208,6 +208,7 @@ def test_vprbench(tmp_path):
   np.save(root / "ground_truth_new.npy", rows, allow_pickle=True)
   ds = load_dataset(f"vprbench:{root}")
   assert ds.protocol == CROSS_TRAVERSAL and ds.tolerance == 0 and ds.exclude == 0
+  assert not ds.ordered and load_dataset(f"vprbench:{root},ordered=1").ordered   # place pairs, not a drive
   assert ds.frames.shape == (7, 8, 8) and ds.queries.shape == (5, 8, 8)  # queries resized to the refs
   np.testing.assert_array_equal(decode_number(ds.frames), np.arange(7))
   expect = np.zeros((5, 7), bool)
@@ -219,6 +220,9 @@ def test_vprbench(tmp_path):
   with pytest.raises(LcdError) as e:
     load_dataset(f"vprbench:{root},gt={root / 'bad.npy'}")
   assert_one_line(e, "bad.npy", "reference 9", "7 reference images")
+  with pytest.raises(LcdError) as e:
+    load_dataset(f"vprbench:{root},ordered=yes")
+  assert_one_line(e, "ordered=yes", "use 0 or 1")
   os.remove(root / "ground_truth_new.npy")
   with pytest.raises(LcdError) as e:
     load_dataset(f"vprbench:{root}")

@@ -23,7 +23,7 @@ import os
 import sys
 
 from lcd_jax.errors import require
-from lcd_jax.eval import protocol
+from lcd_jax.eval import protocol, sequence
 
 ACCEPTS_OVERRIDES = True   # --config.FIELD=VALUE overrides detector config fields
 
@@ -135,6 +135,11 @@ def run(args) -> int:
   cross = dataset.protocol == CROSS_TRAVERSAL
   config = _config(args)
   progress = not args.no_progress
+  sequence_skipped = None
+  if not dataset.ordered and int(config.sequence) > 1 and str(config.mode) == "sequence":
+    sequence_skipped = sequence.UNORDERED
+    config.sequence = 1
+    print(f"lcd detect: {spec}: {sequence_skipped}", file=sys.stderr)
 
   if args.sweep:
     return _run_sweep(args, model, dataset, config, progress)
@@ -187,6 +192,7 @@ def run(args) -> int:
       row.update({"alpha": float(det.config.alpha), "beta": float(det.config.beta), "gamma": float(det.config.gamma),
                   "exclude": int(metrics["exclude"]), "mode": str(det.config.mode), "mask": str(det.config.mask),
                   "threshold_source": threshold_source, "verify_skipped": det.geometry_skipped,
+                  "sequence_skipped": sequence_skipped, "sequence": int(det.config.sequence),
                   "timing": "batch" if args.batch else "online"})
       atomic_write_json(args.json_path, {"dataset": spec, "protocol": dataset.protocol,
                                          "n_frames": int(metrics["n_frames"]), "rows": [row]})

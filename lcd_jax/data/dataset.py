@@ -29,6 +29,9 @@ class Dataset:
   queries: np.ndarray | None = None  # (M, H, W) uint8, cross-traversal only
   exclude: int = 0                # exclusion window w (frames)
   tolerance: int = 2              # match tolerance (frames)
+  ordered: bool = True            # frames (and queries) in capture order, so that neighbours in the list are
+                                  # neighbours in time; False for sets of place pairs (VPR-Bench), where
+                                  # sequence matching would read the list's order as motion
   extras: dict[str, Any] = dataclasses.field(default_factory=dict)  # poses, labels, ...
 
   def __post_init__(self):

@@ -285,6 +285,7 @@ def load_vprbench(spec) -> Dataset:
   gt = read_vprbench_gt(gt_path, len(query_paths), len(ref_paths))
   # Paths as lists: Dataset.split slices ndarray extras of length n_frames, which
   # would cut queries and references alike although they are not aligned here.
+  # A set of place pairs, not a drive: the list's order is no motion (unless ordered=1 says so).
   return Dataset(name=spec.text, protocol=CROSS_TRAVERSAL, frames=frames, queries=queries, gt=gt,
-                 exclude=0, tolerance=0,
+                 exclude=0, tolerance=0, ordered=False,
                  extras={"ref_paths": list(ref_paths), "query_paths": list(query_paths), "gt_file": gt_path})

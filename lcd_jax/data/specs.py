@@ -8,6 +8,8 @@ Options understood for every scheme:
     split=S         train | val | all (contiguous; val = last fifth by default)
     val_fraction=F  fraction held out for split=val (default 0.2)
     exclude=W       exclusion window override (frames)
+    ordered=0|1     whether the frames are in capture order (default 1; vprbench 0): sequence
+                    matching is skipped, with the reason printed and recorded, on unordered data
     limit=N         keep only the first N frames (after the split)
 Camera options, for every scheme that yields camera images (all but synthetic):
     calib=FILE      undistort every frame with this calibration (OpenCV YAML or JSON:
@@ -35,7 +37,7 @@ from lcd_jax.io_utils import open_npz
 
 SCHEMES = ("npz", "folder", "nordland", "synthetic", "fabmap", "kitti", "vprbench", "video")
 CAMERA_OPTIONS = ("calib", "warp")
-COMMON_OPTIONS = ("size", "split", "val_fraction", "exclude", "limit") + CAMERA_OPTIONS
+COMMON_OPTIONS = ("size", "split", "val_fraction", "exclude", "limit", "ordered") + CAMERA_OPTIONS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +111,9 @@ def _apply_common_options(ds: Dataset, spec: Spec, correction: preprocess.Camera
   ds = _apply_pixels(ds, spec, correction)
   if "exclude" in spec.options:
     ds = dataclasses.replace(ds, exclude=int(spec.options["exclude"]))
+  if "ordered" in spec.options:
+    require(spec.options["ordered"] in ("0", "1"), f"{spec.text}: ordered={spec.options['ordered']}: use 0 or 1")
+    ds = dataclasses.replace(ds, ordered=spec.options["ordered"] == "1")
   return dataclasses.replace(ds, name=spec.text)
 
 

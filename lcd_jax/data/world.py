@@ -110,7 +110,7 @@ class WorldConfig:
     """Validates string options (as in a spec) into a config; bad input raises LcdError."""
     values = {}
     for key, text in options.items():
-      if key in ("split", "val_fraction", "limit"):
+      if key in ("split", "val_fraction", "limit", "ordered"):
         continue
       if key == "size":
         from lcd_jax.data.images import parse_size

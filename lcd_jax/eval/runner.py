@@ -179,6 +179,8 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
     protocol.require_longer_than_window(dataset.name, int(dataset.n_frames), protocol.effective_exclude(dataset, exclude))
   rows, metrics, previews = [], {}, {}
   n_q = len(baselines_lib.query_images(dataset))
+  if stages.seq > 1 and not dataset.ordered:
+    print(f"eval: {dataset.name}: {sequence.UNORDERED}", file=sys.stderr)
   for name, m in methods.items():
     method = as_method(name, m)
     t0 = time.perf_counter()
@@ -193,7 +195,7 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
     metrics[name] = res
     in_seq_exclude = res["exclude"] if dataset.protocol == IN_SEQUENCE else None
     previews[name] = _downsample_for_plot(S, in_seq_exclude)
-    own = dataclasses.replace(stages, seq=1) if method.sequential else stages
+    own = dataclasses.replace(stages, seq=1) if method.sequential or not dataset.ordered else stages
     if own.active and (staged_methods is None or name in staged_methods):
       staged = name + own.suffix()
       t0 = time.perf_counter()
@@ -207,6 +209,8 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
     del S
   summary = {"dataset": dataset.name, "protocol": dataset.protocol, "n_frames": int(dataset.n_frames),
              "rows": rows}
+  if stages.seq > 1 and not dataset.ordered:
+    summary["sequence_skipped"] = sequence.UNORDERED
   if any(r["n_queries"] == 0 for r in rows):
     print(f"eval: warning: {dataset.name} has no query with a ground-truth match: recall-based "
           "metrics are 0 by convention", file=sys.stderr)

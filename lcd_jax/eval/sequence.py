@@ -24,6 +24,9 @@ import numpy as np
 from lcd_jax.errors import require
 
 FORWARD = (0.8, 1.0, 1.25)
+# Why a stage or the detector matches single frames on a dataset whose list order is not motion.
+UNORDERED = ("its frames are not in capture order (ordered=0, e.g. a VPR-Bench set of place pairs), so "
+             "sequence matching is skipped; pass ordered=1 in the spec if they are")
 BOTH_WAYS = (-1.25, -1.0, -0.8, 0.8, 1.0, 1.25)
 
 
