@@ -2,7 +2,7 @@
 
 Every loader reads image folders in natural sort order as grey uint8 frames,
 resized while decoding when the spec has size=HxW (unless calib= / warp= need
-the raw frames first, see `specs.decode_size`), through the frame cache
+the raw frames first, see `spec_text.decode_size`), through the frame cache
 (`lcd_jax.data.cache`). Ground-truth files go through `groundtruth.load_matrix`.
 """
 
@@ -14,7 +14,8 @@ import os
 import numpy as np
 
 from lcd_jax import se2
-from lcd_jax.data import cache, groundtruth, specs
+from lcd_jax.data import cache, groundtruth
+from lcd_jax.data.spec_text import decode_size
 from lcd_jax.data import images as image_io
 from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
 from lcd_jax.errors import LcdError, require
@@ -30,7 +31,7 @@ CAMERAS = ("left", "right", "both")
 
 
 def _size(spec):
-  return specs.decode_size(spec)
+  return decode_size(spec)
 
 
 def _int_option(spec, key: str, default: int) -> int:

@@ -32,43 +32,9 @@ import numpy as np
 from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
 from lcd_jax.data import images as image_io
 from lcd_jax.data import preprocess
+from lcd_jax.data.spec_text import CAMERA_OPTIONS, COMMON_OPTIONS, SCHEMES, Spec, decode_size, parse_spec
 from lcd_jax.errors import LcdError, require
 from lcd_jax.io_utils import open_npz
-
-SCHEMES = ("npz", "folder", "nordland", "synthetic", "fabmap", "kitti", "vprbench", "video")
-CAMERA_OPTIONS = ("calib", "warp")
-COMMON_OPTIONS = ("size", "split", "val_fraction", "exclude", "limit", "ordered") + CAMERA_OPTIONS
-
-
-@dataclasses.dataclass(frozen=True)
-class Spec:
-  scheme: str
-  path: str | None
-  options: dict[str, str]
-  text: str
-
-  def get(self, key: str, default=None):
-    return self.options.get(key, default)
-
-
-def parse_spec(text: str) -> Spec:
-  require(isinstance(text, str) and ":" in text,
-          f"dataset spec {text!r}: expected SCHEME:PATH[,key=value] with SCHEME one of {', '.join(SCHEMES)}")
-  scheme, rest = text.split(":", 1)
-  scheme = scheme.strip().lower()
-  require(scheme in SCHEMES, f"dataset spec {text!r}: unknown scheme {scheme!r}; use one of {', '.join(SCHEMES)}")
-  parts = [p for p in rest.split(",") if p.strip()] if rest else []
-  path = None
-  if parts and "=" not in parts[0]:
-    path = os.path.expanduser(parts.pop(0).strip())
-  options = {}
-  for p in parts:
-    require("=" in p, f"dataset spec {text!r}: option {p!r} must be key=value")
-    k, v = p.split("=", 1)
-    options[k.strip()] = v.strip()
-  require(scheme == "synthetic" or path is not None,
-          f"dataset spec {text!r}: {scheme} needs a path, e.g. {scheme}:/data/sequence")
-  return Spec(scheme, path, options, text)
 
 
 def load_dataset(text: str, **overrides) -> Dataset:
@@ -88,13 +54,6 @@ def camera_correction(spec: Spec) -> preprocess.CameraCorrection | None:
           f"{spec.text}: {' and '.join(k + '=' for k in given)} only apply to camera images; synthetic frames "
           "are rendered without a lens, so drop them")
   return preprocess.CameraCorrection.from_options(spec.get("calib"), spec.get("warp"))
-
-
-def decode_size(spec: Spec) -> tuple[int, int] | None:
-  """The size loaders may resize to while decoding: none with calib= / warp=, which need the raw frames."""
-  if "size" not in spec.options or any(k in spec.options for k in CAMERA_OPTIONS):
-    return None
-  return image_io.parse_size(spec.options["size"])
 
 
 def _apply_common_options(ds: Dataset, spec: Spec, correction: preprocess.CameraCorrection | None = None) -> Dataset:

@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from lcd_jax.data import groundtruth, specs
+from lcd_jax.data import groundtruth
+from lcd_jax.data.spec_text import decode_size
 from lcd_jax.data import images as image_io
 from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
 from lcd_jax.errors import LcdError, require
@@ -27,7 +28,7 @@ from lcd_jax.errors import LcdError, require
 def load_video(spec) -> Dataset:
   """The Dataset of a `video:` spec."""
   step = _step(spec)
-  frames, index, fps = read_video(spec.path, step=step, size=specs.decode_size(spec))
+  frames, index, fps = read_video(spec.path, step=step, size=decode_size(spec))
   gt = None
   if spec.get("gt"):
     gt = groundtruth.load_matrix(os.path.expanduser(spec.get("gt")), n_frames=len(frames), key=spec.get("gt_key"))

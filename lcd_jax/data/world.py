@@ -35,6 +35,7 @@ import numpy as np
 
 from lcd_jax.data import world_map, world_render, world_traj
 from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
+from lcd_jax.data.spec_text import parse_spec
 from lcd_jax.data.world_map import World
 from lcd_jax.data.world_traj import gt_matrix, gt_pairs, pairs_to_matrix  # noqa: F401 (re-exported)
 from lcd_jax.errors import LcdError, require
@@ -135,7 +136,6 @@ class WorldConfig:
 def parse_config(spec) -> WorldConfig:
   """WorldConfig of a `lcd_jax.data.specs.Spec` (or of a spec string)."""
   if isinstance(spec, str):
-    from lcd_jax.data.specs import parse_spec
     spec = parse_spec(spec)
   require(spec.path is None, f"{spec.text}: the synthetic scheme takes no path, only key=value options")
   return WorldConfig.from_options(spec.options, where=spec.text)

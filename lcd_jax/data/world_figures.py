@@ -16,6 +16,8 @@ import time
 
 import numpy as np
 
+from lcd_jax.data.spec_text import parse_spec
+
 SEASONS = ("summer", "autumn", "winter", "spring")
 LABEL_NAMES = ("sky", "floor", "wall", "dynamic")
 
@@ -24,7 +26,6 @@ def draw_world(spec_text: str, out: str, *, stream: bool = False, chunk: int = 1
   """Writes the world pictures (and optionally a streamed full render) into `out`; returns the summary."""
   from lcd_jax.data import world, world_render
   from lcd_jax.data.odometry import write_planar
-  from lcd_jax.data.specs import parse_spec
   from lcd_jax.errors import require
   from lcd_jax.io_utils import atomic_save_npz, atomic_write_json
 
