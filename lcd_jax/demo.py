@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import os
 
+from lcd_jax import api
 from lcd_jax.config_utils import load_config
 from lcd_jax.data.specs import load_dataset
+from lcd_jax.data.world_figures import draw_world
 from lcd_jax.detector.calibration import make_detector
 from lcd_jax.detector.config import default_config
 from lcd_jax.detector.evaluate import evaluate_result, metrics_row, process_sequence
 from lcd_jax.eval import runner
-from lcd_jax.data.world_figures import draw_world
 from lcd_jax.slam import pipeline
 from lcd_jax.slam.run import reported_loops, slam_inputs, write_outputs
 from lcd_jax.train.loop import train_and_evaluate
@@ -36,7 +37,6 @@ def run_demo(workdir: str = "runs/demo", *, steps: int | None = None, train_spec
              eval_spec: str = EVAL_WORLD, baselines=BASELINES, detector: bool = True,
              overrides: dict | None = None, stages: runner.Stages = STAGES) -> dict:
   """steps / train_spec / overrides: changes to configs/general_siamese.py (None: its own)."""
-  from lcd_jax import api
   os.makedirs(workdir, exist_ok=True)
   print(f"demo: 1/5 drawing the world into {workdir}/world_*.png")
   draw_world(eval_spec, workdir)

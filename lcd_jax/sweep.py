@@ -25,11 +25,16 @@ import time
 import traceback
 from typing import Callable, Sequence
 
+import numpy as np
 from tqdm import tqdm
 
 from lcd_jax.config_utils import apply_overrides, load_module, placeholder_free
+from lcd_jax.data.specs import load_dataset
 from lcd_jax.errors import LcdError, require
+from lcd_jax.eval import baselines, protocol
 from lcd_jax.io_utils import atomic_write_json, atomic_write_text, save_figure
+from lcd_jax.train import siamese
+from lcd_jax.train.loop import train_and_evaluate
 
 METRICS = ("r_at_1", "r_at_100p", "ap", "pair_accuracy", "pair_f1", "pair_roc_auc")
 POINT_FILE = "sweep_point.json"
@@ -82,14 +87,12 @@ def _read_json(path: str) -> dict:
 
 def train_point(config, workdir: str, progress: bool = True) -> None:
   """Trains (or resumes) one point with the one training loop."""
-  from lcd_jax.train.loop import train_and_evaluate
   train_and_evaluate(config, workdir, progress=progress)
 
 
 def _shared_pretraining(configs: list, workdir: str, train_fn: Callable, progress: bool) -> tuple[list, dict]:
   """Gives every init=autoencoder point without init_from a shared, trained
   autoencoder workdir. Returns (configs with init_from set, {ae dir: seconds})."""
-  from lcd_jax.train import siamese
   ae_dirs: dict[str, str] = {}
   seconds: dict[str, float] = {}
   out = []
@@ -116,7 +119,6 @@ def _shared_pretraining(configs: list, workdir: str, train_fn: Callable, progres
 def _n_train_frames(config) -> int | None:
   if float(config.get("tune_fraction", 0.0)) <= 0:
     return None
-  from lcd_jax.train import siamese
   return siamese.split_datasets(config)[0].n_frames
 
 
@@ -212,8 +214,6 @@ def _point_metrics(point_dir: str) -> dict:
 
 def _reference_row(config, name: str) -> dict:
   """A baseline scored on the validation split of the sweep's data."""
-  from lcd_jax.data.specs import load_dataset
-  from lcd_jax.eval import baselines, protocol
   ds = load_dataset(config.data, split="val")
   t0 = time.perf_counter()
   m = protocol.evaluate_similarity(baselines.make_baseline(name).similarity(ds), ds)
@@ -302,7 +302,6 @@ def _markdown(results, reference, keys, config_path) -> str:
 def _plot(results, reference, keys):
   # A bare Figure, not pyplot: no backend switch under a notebook's inline plots, nothing left open.
   from matplotlib.figure import Figure
-  import numpy as np
   grouped = group_over_seeds(results, keys)
   gkeys = [k for k in keys if k != "seed"]
   # x axis: the first key (e.g. loss); bars: the keys that vary within an x value (e.g. init),

@@ -23,6 +23,7 @@ import dataclasses
 
 import numpy as np
 
+from lcd_jax.data import images as image_io
 from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
 from lcd_jax.errors import require
 
@@ -170,7 +171,6 @@ def confusable_neighbours(relation: Relation, k: int, size: tuple[int, int] = (8
   """(U, k) for every item the k known negatives that look most like it in a
   cheap descriptor (area-downsampled, standardised pixels; cosine): places a
   random batch rarely puts side by side, so that in-batch mining finds hard negatives."""
-  from lcd_jax.data import images as image_io
   x = image_io.resize(relation.images, size).reshape(len(relation.images), -1).astype(np.float32)
   x -= x.mean(1, keepdims=True)
   x /= np.linalg.norm(x, axis=1, keepdims=True) + 1e-6

@@ -62,10 +62,12 @@ import ml_collections
 import numpy as np
 
 from lcd_jax import geometry
-from lcd_jax.detector.encoder import FeatureEncoder
+from lcd_jax.config_utils import apply_overrides, deep_update
 from lcd_jax.detector import mapstore, masking
-from lcd_jax.eval import sequence
+from lcd_jax.detector.config import default_config
+from lcd_jax.detector.encoder import FeatureEncoder
 from lcd_jax.errors import require
+from lcd_jax.eval import sequence
 from lcd_jax.index import DTYPES, ExactIndex, dequantize, make_index, to_host
 
 
@@ -126,8 +128,6 @@ class _Buffer:
 
 
 def _resolve_config(config):
-  from lcd_jax.config_utils import apply_overrides, deep_update
-  from lcd_jax.detector.config import default_config
   if config is None:
     return default_config()
   if isinstance(config, dict):
@@ -681,7 +681,6 @@ class LoopDetector:
     """A detector that resumes the map saved at `path`; `model` must be the one that built it.
 
     config_overrides: e.g. {"alpha": 0.85} to change thresholds on resume."""
-    from lcd_jax.config_utils import apply_overrides
     header, arrays = mapstore.read_map(path)
     config = ml_collections.ConfigDict(header["config"])
     if config_overrides:

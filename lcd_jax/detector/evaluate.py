@@ -18,9 +18,13 @@ import dataclasses
 import time
 
 import numpy as np
+from tqdm import tqdm
 
+from lcd_jax.data import mixture
+from lcd_jax.data.dataset import IN_SEQUENCE
 from lcd_jax.detector import masking
 from lcd_jax.errors import require
+from lcd_jax.eval.protocol import evaluate_candidates, evaluate_similarity, true_positive_mask
 
 
 @dataclasses.dataclass
@@ -47,7 +51,6 @@ def calibration_frames(model, spec: str = "train", n: int = 512) -> np.ndarray |
   """Frames for `LoopDetector.calibrate`: "train" = the model's own training data (its config's
   data and split), "none" = None (the detector then centres on its warm-up frames), else a
   dataset spec. At most `n` frames, evenly spaced (both traversals for cross-traversal data)."""
-  from lcd_jax.data import mixture
   if spec == "none":
     return None
   size = tuple(int(v) for v in model.config.model.input_size)
@@ -79,7 +82,6 @@ def process_sequence(detector, frames=None, queries=None, *, features: Features 
   (queried, then inserted) with t = its index. Cross-traversal: `frames` are
   inserted, then each of `queries` is looked up; candidates index `frames`.
   """
-  from tqdm import tqdm
   require(len(detector) == 0, "run_sequence needs an empty detector (a fresh LoopDetector or .reset())")
   cross = queries is not None or query_features is not None
   if online:
@@ -177,7 +179,6 @@ def gated_accuracy(candidates, gt, *, in_sequence: bool, exclude: int, tolerance
   nothing and has no loop in its ground-truth row. Also precision / recall of
   the reported loops (the operating point the thresholds pick).
   """
-  from lcd_jax.eval.protocol import true_positive_mask
   gt = np.asarray(gt, bool)
   if in_sequence:
     gt = np.tril(gt, -1)
@@ -204,8 +205,6 @@ def evaluate_result(result: SequenceResult, dataset, *, exclude: int, tolerance:
   gamma's role). reported_*, precision, recall, accuracy and n_declared describe the loops
   the detector reports at its own thresholds. curve=True adds `ranking`, the sweep's PR curve (arrays).
   """
-  from lcd_jax.data.dataset import IN_SEQUENCE
-  from lcd_jax.eval.protocol import evaluate_candidates
   require(dataset.gt is not None, f"{dataset.name}: no ground truth, so nothing can be scored")
   in_seq = dataset.protocol == IN_SEQUENCE
   tol = (dataset.tolerance if tolerance is None else int(tolerance)) if in_seq else 0
@@ -235,7 +234,6 @@ def metrics_row(metrics: dict, detector) -> dict:
 
 def single_stage(low_db: np.ndarray, dataset, *, low_q: np.ndarray | None = None, exclude: int | None = None) -> dict:
   """The same model without the detector: argmax over the full Data(L) similarity (PROTOCOL.md's `model` row)."""
-  from lcd_jax.eval.protocol import evaluate_similarity
   q = low_db if low_q is None else low_q
   S = q @ low_db.T
   out = evaluate_similarity(S, dataset, exclude=exclude)

@@ -8,18 +8,19 @@ point sees the same Data(H)). `markdown_tables(rows)` prints the tables.
 from __future__ import annotations
 
 import numpy as np
+from tqdm import tqdm
 
+from lcd_jax.data.dataset import CROSS_TRAVERSAL
+from lcd_jax.detector import masking
+from lcd_jax.detector.detector import LoopDetector
+from lcd_jax.detector.evaluate import encode_frames, evaluate_result, process_sequence, single_stage
 from lcd_jax.errors import require
+from lcd_jax.eval.protocol import effective_exclude
 
 
 def run_sweep(model, dataset, config, points: list[dict], *, exclude: int | None = None,
               calibration=None, progress: bool = True) -> dict:
   """{"rows": [metrics of each point + its overrides], "single_stage": metrics of the plain argmax search}."""
-  from tqdm import tqdm
-  from lcd_jax.data.dataset import CROSS_TRAVERSAL
-  from lcd_jax.detector.detector import LoopDetector
-  from lcd_jax.detector.evaluate import encode_frames, evaluate_result, process_sequence, single_stage
-  from lcd_jax.eval.protocol import effective_exclude
   require(len(points) > 0, "the sweep config's get_sweep() returned no points")
   require(dataset.gt is not None, f"{dataset.name}: a sweep needs ground truth")
   cross = dataset.protocol == CROSS_TRAVERSAL
@@ -126,12 +127,6 @@ def masking_ablation(model, dataset, config, maskers: dict, *, exclude: int | No
   LabelMasker(labels)). Every row uses the same centring mean (from the unmasked
   `calibration` frames, or the unmasked stream's warm-up), so rows differ only by masking.
   """
-  from tqdm import tqdm
-  from lcd_jax.data.dataset import CROSS_TRAVERSAL
-  from lcd_jax.detector import masking
-  from lcd_jax.detector.detector import LoopDetector
-  from lcd_jax.detector.evaluate import encode_frames, evaluate_result, process_sequence, single_stage
-  from lcd_jax.eval.protocol import effective_exclude
   require(dataset.gt is not None, f"{dataset.name}: the ablation needs ground truth")
   require(dataset.protocol != CROSS_TRAVERSAL, f"{dataset.name}: the masking ablation is for in-sequence data")
   config = config.copy_and_resolve_references()

@@ -9,10 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from lcd_jax import models
-from lcd_jax.models import to_model_input
 from lcd_jax.data import mixture
+from lcd_jax.data.preprocess import augment_batch
 from lcd_jax.errors import LcdError
 from lcd_jax.io_utils import save_figure
+from lcd_jax.models import to_model_input
 
 
 # The loss is a mean over equally weighted examples: with several devices the loop splits each batch
@@ -55,7 +56,6 @@ def loss_fn(module, config):
   def fn(params, batch, rng):
     x = to_model_input(batch["image"])
     if augment.enabled:
-      from lcd_jax.data.preprocess import augment_batch
       x = augment_batch(rng, x[..., 0], brightness=augment.brightness, contrast=augment.contrast,
                         shift=augment.shift)[..., None]
     recon, _ = module.apply({"params": params}, x)

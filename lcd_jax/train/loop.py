@@ -122,6 +122,10 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
   mngr = checkpoint.manager(workdir, max_to_keep=int(config.max_to_keep))
   start = mngr.latest_step()
   if start is None:
+    # A task that starts from another run's weights names that run; it is trained (or resumed) here.
+    pretraining = task.pretraining(config, workdir) if hasattr(task, "pretraining") else None
+    if pretraining is not None:
+      train_and_evaluate(*pretraining, progress=progress)
     state = create_state(task, module, config, init_rng)
     state = state.replace(params=task.warm_start(state.params, config, workdir=workdir))
     start = 0

@@ -17,6 +17,7 @@ import optax
 
 from lcd_jax import models
 from lcd_jax.data import images as image_io
+from lcd_jax.data.preprocess import augment_batch
 from lcd_jax.data.specs import load_dataset
 from lcd_jax.errors import require
 from lcd_jax.io_utils import save_figure
@@ -80,7 +81,6 @@ def loss_fn(module, config):
     labels = batch["label"].astype(jnp.int32)
     if augment.enabled:
       # Photometric jitter only: a shift would have to move the labels too.
-      from lcd_jax.data.preprocess import augment_batch
       x = augment_batch(rng, x[..., 0], brightness=augment.brightness, contrast=augment.contrast)[..., None]
     logits, _ = module.apply({"params": params}, x)
     loss = weighted_cross_entropy(logits, labels, weights_C)

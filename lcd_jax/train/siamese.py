@@ -5,7 +5,8 @@ Losses (`config.loss`): "bce" (pair logits; concat or embedding head),
 batches mined by `config.mining`: batch_all | batch_hard | semi_hard).
 Initialisation (`config.init`): "scratch", or "autoencoder": the encoder
 weights of the autoencoder workdir `config.init_from`, or, when that is unset,
-of an autoencoder trained first in `<workdir>/pretrain` (`config.pretrain`).
+of an autoencoder the training loop trains first in `<workdir>/pretrain` (`config.pretrain`,
+see `pretraining`).
 `config.tune_fraction` > 0 holds the last part of the training split out of
 training (Siamese and autoencoder alike) and scores it too, for tuning without
 touching the validation split. `config.select.every` > 0 picks the training step that scores
@@ -22,15 +23,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lcd_jax import losses, models
+from lcd_jax import api, losses, models
+from lcd_jax.api import Model
 from lcd_jax.batching import batched
 from lcd_jax.data import images as image_io
 from lcd_jax.data import mixture
 from lcd_jax.data import pairs as pair_data
 from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
+from lcd_jax.data.preprocess import augment_batch
 from lcd_jax.errors import LcdError, require
+from lcd_jax.eval import protocol
 from lcd_jax.io_utils import atomic_write_json
-from lcd_jax.models import to_model_input
+from lcd_jax.models import to_model_input, whitening
+from lcd_jax.models.siamese import join_members
 
 INITS = ("scratch", "autoencoder")
 SELECT_METRICS = ("r_at_1", "r_at_100p", "ap")
@@ -131,7 +136,6 @@ def pretrain_config(config, n_train_frames: int | None = None):
 
 def encoder_source(init_dir: str):
   """(model config, encoder params) of a trained workdir (autoencoder or Siamese)."""
-  from lcd_jax import api
   model = api.load(init_dir)
   params = model.variables["params"]
   require("encoder" in params, f"{init_dir}: this workdir's model has no encoder to initialise from; "
@@ -155,9 +159,18 @@ def load_encoder(params, encoder, source: str):
   return {**params, "encoder": enc}
 
 
+def pretraining(config, workdir: str):
+  """(autoencoder config, its workdir) that the loop trains first for init=autoencoder without
+  init_from, in `<workdir>/pretrain`; None when nothing needs pretraining."""
+  if config.init != "autoencoder" or config.init_from is not None:
+    return None
+  train_ds, _ = split_datasets(config)[0]
+  return pretrain_config(config, train_ds.n_frames), os.path.join(workdir, PRETRAIN_SUBDIR)
+
+
 def warm_start(params, config, workdir: str | None = None):
-  """init=autoencoder: encoder weights from `init_from`, or from an autoencoder
-  trained (and resumed, if interrupted) in `<workdir>/pretrain`."""
+  """init=autoencoder: encoder weights from `init_from`, or from the autoencoder the loop trained
+  in `<workdir>/pretrain` (`pretraining`)."""
   if config.init == "scratch":
     return params
   init_from = config.init_from
@@ -165,10 +178,7 @@ def warm_start(params, config, workdir: str | None = None):
     require(workdir is not None,
             "config.init=autoencoder without config.init_from needs the workdir to pretrain in; "
             "pass --config.init_from=AE_WORKDIR (train one with configs/deconvnet_ae.py)")
-    from lcd_jax.train.loop import train_and_evaluate
     init_from = os.path.join(workdir, PRETRAIN_SUBDIR)
-    train_ds, _ = split_datasets(config)[0]
-    train_and_evaluate(pretrain_config(config, train_ds.n_frames), init_from)
   source, encoder = encoder_source(init_from)
   theirs, ours = str(source.get("activation", "elu")), str(config.model.activation)
   require(theirs == ours, f"{init_from}: its encoder uses activation {theirs}, this model {ours}; "
@@ -215,7 +225,6 @@ def loss_fn(module, config):
   def aug(rng, x_BxHxW):
     x = to_model_input(x_BxHxW)[..., 0]
     if augment.enabled:
-      from lcd_jax.data.preprocess import augment_batch
       k_photo, k_cut = jax.random.split(rng)
       k_gamma, k_blur = jax.random.split(jax.random.fold_in(rng, 1))  # old configs keep their keys
       if float(augment.get("gamma", 0.0)) > 0:
@@ -237,7 +246,6 @@ def loss_fn(module, config):
       per = [mining(module.apply(variables, e, e, method="distance_matrix"), batch["pos"], batch["neg"], margin)
              for e in es]
       loss, active = sum(l for l, _ in per) / len(per), sum(a for _, a in per) / len(per)
-      from lcd_jax.models.siamese import join_members
       z = join_members(es)
       D = module.apply(variables, z, z, method="distance_matrix")
     elif kind == "triplet":
@@ -292,7 +300,6 @@ def after_training(module, params, config, data):
   the training pool's positive pairs, as `describe` sees those images (test-time shifts included)."""
   if str(config.model.whiten) == "none":
     return params
-  from lcd_jax.models import whitening
   rel = data["relation"]
   fn = jax.jit(lambda v, x: module.apply(v, to_model_input(x), method="eval_parts"))
   variables = {"params": params}
@@ -319,7 +326,6 @@ def _similarity(model, dataset: Dataset, config) -> np.ndarray:
 
 def evaluate(model, dataset: Dataset, config) -> dict:
   """Protocol metrics (R@1, R@100P, AP) and pair metrics of a trained Siamese `model` on `dataset`."""
-  from lcd_jax.eval import protocol
   S = _similarity(model, dataset, config)
   place = _scalars(protocol.evaluate_similarity(S, dataset))
   in_seq = dataset.protocol == IN_SEQUENCE
@@ -350,8 +356,6 @@ def _mean_metrics(runs: list[dict]) -> dict:
 def select_score(module, params, config, data) -> float:
   """`config.select.metric` on the held-out selection data (the mean over its parts), for
   `train/selection.py`: `config.select.data`, or else the tune slice."""
-  from lcd_jax.api import Model
-  from lcd_jax.eval import protocol
   model = Model(config=config, module=module, variables={"params": params})
   metric = str(config.select.metric)
   return float(np.mean([protocol.evaluate_similarity(_similarity(model, ds, config), ds)[metric]
@@ -359,7 +363,6 @@ def select_score(module, params, config, data) -> float:
 
 
 def finish(module, params, config, data, workdir):
-  from lcd_jax.api import Model
   model = Model(config=config, module=module, variables={"params": params})
   out = {}
   vals = [ds for ds in mixture.load_parts(config.data, split="val") if ds.gt is not None and ds.gt.any()]

@@ -8,7 +8,9 @@
   get_batch(data, config, step) -> dict of numpy arrays   # deterministic in (seed, step)
   finish(module, params, config, data, workdir) -> dict   # pictures, quick evaluation
 
-and optionally after_training(module, params, config, data) -> params, run once after the last
+and optionally pretraining(config, workdir) -> (config, workdir) | None, a run the loop trains (or
+resumes) before a fresh start, whose weights warm_start then reads; after_training(module, params,
+config, data) -> params, run once after the last
 step, before its checkpoint (parameters fitted rather than trained, e.g. whitening maps), and
 EXAMPLE_MEAN_LOSS = True when the loss is a mean over equally weighted examples
 (the loop then splits batches over several devices with `shard_map`, see `step.py`).
