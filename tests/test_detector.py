@@ -89,7 +89,7 @@ def test_centring_warmup_holds_frames_until_the_mean_is_known(encoder):
   det.add_features(lows[3], highs[3])            # 4th frame: the mean is fixed, the 4 frames go in
   mu_low, mu_high = det.center
   np.testing.assert_allclose(mu_low, lows[:4].mean(0), rtol=1e-6)
-  stored = det._low.view
+  stored = det.state.low.view
   expect = (lows[:4] - mu_low) / np.linalg.norm(lows[:4] - mu_low, axis=1, keepdims=True)
   np.testing.assert_allclose(stored, expect, rtol=1e-5, atol=1e-6)
   assert abs(float(stored[0] @ stored[1])) < 0.9    # the shared offset is gone
@@ -98,14 +98,14 @@ def test_centring_warmup_holds_frames_until_the_mean_is_known(encoder):
   for i in range(3):
     det.add_features(lows[i], highs[i])
   np.testing.assert_allclose(det.center[0], lows[:2].mean(0), rtol=1e-6)
-  assert det._low.n == 3
+  assert det.state.low.n == 3
   # calibrate() sets the mean from frames up front, and only before the first frame.
   det = make(encoder, center="mean")
   frames = rng.integers(0, 255, (6, 16, 32), dtype=np.uint8)
   det.calibrate(frames)
   np.testing.assert_allclose(det.center[0], encoder.many(frames)[0].mean(0), rtol=1e-5)
   det.add_features(lows[0], highs[0])
-  assert det._low.n == 1
+  assert det.state.low.n == 1
   with pytest.raises(LcdError, match="before the first frame"):
     det.calibrate(frames)
 
@@ -222,7 +222,7 @@ def test_add_equals_add_features_of_the_frames_encodings(encoder, mode, center, 
   assert key(got) == key(want) and sum(d is not None for d in got) >= 5
   np.testing.assert_array_equal(a.keyframes, b.keyframes)
   np.testing.assert_array_equal(a.frame_ids, b.frame_ids)
-  np.testing.assert_allclose(a._low.view, b._low.view, rtol=0, atol=1e-6)
+  np.testing.assert_allclose(a.state.low.view, b.state.low.view, rtol=0, atol=1e-6)
   resumed = load_map(str(tmp_path / "a.npz"), encoder)
   assert len(resumed) == 18
   assert key([resumed.add(f, t=10 * i) for i, f in enumerate(frames[18:], 18)]) == key(got[18:])

@@ -32,8 +32,8 @@ import numpy as np
 from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
 from lcd_jax.data import images as image_io
 from lcd_jax.data import preprocess
-from lcd_jax.data.spec_text import CAMERA_OPTIONS, COMMON_OPTIONS, SCHEMES, Spec, decode_size, parse_spec
-from lcd_jax.errors import LcdError, require
+from lcd_jax.data.spec_text import CAMERA_OPTIONS, Spec, decode_size, parse_spec
+from lcd_jax.errors import require
 from lcd_jax.io_utils import open_npz
 
 

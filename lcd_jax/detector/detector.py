@@ -27,6 +27,10 @@ descriptor, `data_h = "low"`; seed 001's high-dimensional pre-bottleneck maps wi
    reference frame; a later frame whose similarity to the reference falls below
    beta becomes a key frame and the frame after it the new reference.
 
+State. Everything the detector remembers is one `DetectorState` (state.py), changed only by
+that module's pure steps; this class masks and encodes frames, keeps the search indexes that
+mirror the state's Data(H) / Data(L) rows, and saves the state as a map file (mapstore.py).
+
 Timing of `add` (one frame, batch 1): the encoding is dispatched, then, while the
 encoder's program runs (on one core), the previous frame is stored and step 1's
 search is queued on the device behind the encoding, so it starts the moment the
@@ -54,77 +58,19 @@ queries form a sequence of their own.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from lcd_jax import geometry
 from lcd_jax.config_utils import apply_overrides, deep_update
 from lcd_jax.detector import mapstore, masking
+from lcd_jax.detector import state as det_state
 from lcd_jax.detector.config import default_config
 from lcd_jax.detector.encoder import FeatureEncoder
+from lcd_jax.detector.state import MODES, Detection, DetectorParams, DetectorState, Lookup  # noqa: F401 (re-exported)
 from lcd_jax.errors import require
-from lcd_jax.eval import sequence
 from lcd_jax.index import DTYPES, ExactIndex, dequantize, make_index, to_host
-
-
-@dataclasses.dataclass(frozen=True)
-class Detection:
-  """A reported loop: frame `query` revisits frame `match` (frame ids `t`).
-
-  score: Data(L) similarity of the pair; verified: the geometric check's
-  verdict, or None when geometric verification is off.
-  """
-  query: int
-  match: int
-  score: float
-  verified: bool | None = None
-
-
-@dataclasses.dataclass(frozen=True)
-class Lookup:
-  """Everything one query found (for evaluation): the best Data(L) match of the
-  open ranges before gamma (`match` = frame index, -1 if no range opened), its
-  score, how many key frames passed alpha, and the reported detection."""
-  match: int
-  score: float
-  n_ranges: int
-  detection: Detection | None
-
-
-MODES = ("sequence", "two_tier", "single")
-
-
-class _Buffer:
-  """A growable (N, D) float32 array (amortised doubling: O(1) appends)."""
-
-  def __init__(self, dim: int, dtype=np.float32, capacity: int = 1024):
-    self._a = np.zeros((capacity, dim) if dim else (capacity,), dtype)
-    self.n = 0
-
-  def append(self, row) -> None:
-    if self.n == len(self._a):
-      self._a = np.concatenate([self._a, np.zeros_like(self._a)])
-    self._a[self.n] = row
-    self.n += 1
-
-  def extend(self, rows) -> None:
-    rows = np.asarray(rows, self._a.dtype)
-    need = self.n + len(rows)
-    if need > len(self._a):
-      cap = max(need, 2 * len(self._a))
-      grown = np.zeros((cap,) + self._a.shape[1:], self._a.dtype)
-      grown[:self.n] = self._a[:self.n]
-      self._a = grown
-    self._a[self.n:need] = rows
-    self.n = need
-
-  @property
-  def view(self) -> np.ndarray:
-    return self._a[:self.n]
 
 
 def _resolve_config(config):
@@ -132,9 +78,8 @@ def _resolve_config(config):
     return default_config()
   if isinstance(config, dict):
     return apply_overrides(default_config(), config)
-  base = default_config()
   # A config from an older file may lack newer fields: fill them from the defaults.
-  merged = base.to_dict()
+  merged = default_config().to_dict()
   return ml_collections.ConfigDict(deep_update(merged, config.to_dict() if hasattr(config, "to_dict") else dict(config)))
 
 
@@ -156,44 +101,9 @@ def _check_config(c) -> None:
   require(c.fill in masking.FILLS, f"detector fill={c.fill!r}: use one of {', '.join(masking.FILLS)}")
 
 
-@dataclasses.dataclass(frozen=True)
-class _Settings:
-  """The config's per-frame values as plain Python scalars (a ConfigDict attribute costs ~2 us:
-  ~40 us a frame over the ~20 reads of one `add`)."""
-  mode: str
-  alpha: float
-  beta: float
-  gamma: float
-  exclude: int
-  top_k: int
-  range_margin: int
-  consistency: int
-  consistency_tol: int
-  data_h: str
-  keyframe_feature: str
-  center: str
-  center_frames: int
-  fill: str
-  sequence: int
-  verify_top_k: int
-  verify_weight: float
-  threshold: float
-  size_correction: bool
-  geometric: bool
-  geometric_required: bool
-
-  @classmethod
-  def of(cls, c) -> "_Settings":
-    kinds = {f.name: f.type for f in dataclasses.fields(cls)}
-    cast = {"str": str, "float": float, "int": int, "bool": bool}
-    values = {k: c[k] for k in kinds if k not in ("geometric", "geometric_required")}
-    values.update(geometric=c.geometric.enabled, geometric_required=c.geometric.required)
-    return cls(**{k: cast[kinds[k]](v) for k, v in values.items()})
-
-
 @jax.jit
 def _centred_device(x_1xD, mu_D):
-  """`LoopDetector._centred` of one feature on the device (float32, the same formula)."""
+  """`state.centred` of one feature on the device (float32, the same formula)."""
   v = x_1xD - mu_D
   return v / jnp.maximum(jnp.linalg.norm(v, axis=1, keepdims=True), 1e-8)
 
@@ -209,19 +119,17 @@ class LoopDetector:
     `module.features` is used (Data(L) = "low", Data(H) = "high"), compared by
     cosine: a Siamese concat head's learned `compare` is not used.
   masker: overrides `config.mask` with a masker object (see masking.py).
+  `detector.state` is the `DetectorState` after every frame it has stored.
   """
 
   def __init__(self, config, model, *, masker=None):
     config = _resolve_config(config)
     _check_config(config)
-    # Read-only (a FrozenConfigDict): the detector reads it once; make a new detector to change it.
     self.config = ml_collections.FrozenConfigDict(config)
-    self._p = _Settings.of(self.config)
+    self.params = DetectorParams.of(self.config)
     self.encoder = model if isinstance(model, FeatureEncoder) else FeatureEncoder(model)
     self.masker = masker if masker is not None else masking.make_masker(
         self.config.mask, **{k: self.config.motion[k] for k in ("model", "threshold", "scale", "dilate", "min_area")})
-    self._geometry = geometry.GeometricParams.of(self.config.geometric)
-    self._sequence = sequence.SequenceParams(length=self._p.sequence)
     self.geometry_skipped: str | None = None   # why frames were not verified (too small), once known
     self.reset()
 
@@ -229,28 +137,44 @@ class LoopDetector:
 
   def reset(self) -> None:
     """Empties the map (a new run)."""
-    d_low, d_high = self.encoder.dims
-    self._low = _Buffer(d_low)                       # Data(L): every frame
-    self._t = _Buffer(0, np.int64)                   # frame id of every frame
-    self._kf = _Buffer(0, np.int64)                  # frame index of every key frame
-    d_h = d_low if self.config.data_h == "low" else d_high
-    storage = {"dtype": str(self.config.data_h_dtype)} if self.config.index == "exact" else {}
-    self._high_index = make_index(self.config.index, d_h, **storage)   # Data(H): key frames, id = key-frame number
-    self._low_index = make_index(self.config.index, d_low) if self.config.mode == "single" else None
-    self._images = []                                 # frames kept for geometric verification
-    self._orb = {}                                    # their ORB features, computed on first use
-    self._rows = {True: [], False: []}                # mode=sequence: the last queries' standardised rows
-                                                      # (in-sequence adds / cross-traversal queries)
-    self._ref = None                                  # descriptor of the reference frame
-    self._ref_pending = False                         # the next frame becomes the reference
-    self._last_query = None                           # (query number, match index) of the last candidate
-    self._streak = 0
-    self._n_queries = 0
-    self._mu = None                                   # (mu_low, mu_high) once known (center = "mean")
-    self._mu_dev = None                               # self._mu on the device, for _start_search
-    self._pending = []                                # warm-up frames held until the mean is known
-    self._deferred = None                             # the last add()'s frame, stored by _flush()
+    self._set_state(det_state.empty(self.params, *self.encoder.dims))
     self.masker.reset()
+
+  def _set_state(self, state: DetectorState) -> None:
+    """A new state, with fresh indexes and ORB cache (they mirror it)."""
+    self._state = state
+    d_low = self.encoder.dims[0]
+    storage = {"dtype": self.params.high_dtype} if self.config.index == "exact" else {}
+    self._high_index = make_index(self.config.index, state.high.buffer.shape[1], **storage)   # id = key-frame number
+    self._low_index = make_index(self.config.index, d_low) if self.params.mode == "single" else None
+    self._orb = det_state.OrbCache(self.params.geometry)
+    self._mu_dev = None
+    self._deferred = None   # the last add()'s frame, stored by _flush()
+    self._sync()
+
+  def _sync(self) -> None:
+    """Brings the indexes up to the state's rows (appends only) and the device copy of the mean."""
+    s = self._state
+    if len(self._high_index) < s.high.n:
+      a = len(self._high_index)
+      stored, scales = s.high.view[a:], None if s.high_scales is None else s.high_scales.view[a:]
+      if isinstance(self._high_index, ExactIndex):
+        self._high_index.add_stored(stored, scales)
+      else:
+        self._high_index.add(dequantize(stored, scales))
+    if self._low_index is not None and len(self._low_index) < s.low.n:
+      self._low_index.add(s.low.view[len(self._low_index):])
+    if self._mu_dev is None and s.mu is not None:
+      self._mu_dev = jax.device_put(s.mu)
+
+  @property
+  def state(self) -> DetectorState:
+    self._flush()
+    return self._state
+
+  def _update(self, state: DetectorState) -> None:
+    self._state = state
+    self._sync()
 
   def _flush(self) -> None:
     """Stores the frame the last `add` left to store: `add` stores each frame while the next one
@@ -259,16 +183,15 @@ class LoopDetector:
     d = self._deferred
     if d is not None:
       self._deferred = None
-      self._store(*d)
+      self._update(det_state.insert(self.params, self._state, *d))
 
   def __len__(self) -> int:
-    return self._low.n + len(self._pending) + (self._deferred is not None)
+    return self._state.n_frames + (self._deferred is not None)
 
   @property
   def center(self) -> tuple[np.ndarray, np.ndarray] | None:
     """(mu_low, mu_high) the features are centred on, or None (not known yet / center = none)."""
-    self._flush()
-    return self._mu
+    return self.state.mu
 
   def calibrate(self, frames) -> None:
     """Sets the centring mean from frames (masked and encoded like the stream), before the first frame."""
@@ -282,51 +205,28 @@ class LoopDetector:
 
   def set_center(self, mu_low, mu_high) -> None:
     """Sets the centring mean directly (raw, uncentred feature space)."""
-    self._flush()
     d_low, d_high = self.encoder.dims
     mu_low, mu_high = np.asarray(mu_low, np.float32).reshape(-1), np.asarray(mu_high, np.float32).reshape(-1)
     require(mu_low.shape == (d_low,) and mu_high.shape == (d_high,),
             f"set_center: expected means of sizes {d_low} and {d_high}, got {mu_low.shape} and {mu_high.shape}")
-    self._mu = (mu_low, mu_high)
-    self._mu_dev = jax.device_put(self._mu)
-
-  def _centred(self, low, high):
-    """Raw encoder features -> the stored / compared form (centred and re-normalised when center = mean)."""
-    low = np.asarray(low, np.float32).reshape(-1)
-    high = np.asarray(high, np.float32).reshape(-1)
-    if self._p.center == "mean":
-      mu_low, mu_high = self._mu
-      low, high = low - mu_low, high - mu_high
-      low, high = low / max(float(np.linalg.norm(low)), 1e-8), high / max(float(np.linalg.norm(high)), 1e-8)
-    # data_h = low (the default): Data(H) holds the key frames' low-dimensional descriptors.
-    return (low, low) if self._p.data_h == "low" else (low, high)
-
-  def _finish_warmup(self) -> None:
-    """Fixes the mean from the held-back frames and inserts them."""
-    if self._mu is None and self._pending:
-      lows = np.stack([p[0] for p in self._pending])
-      highs = np.stack([p[1] for p in self._pending])
-      self.set_center(lows.mean(0), highs.mean(0))
-    pending, self._pending = self._pending, []
-    for low, high, t, image, keyframe in pending:
-      self._insert(*self._centred(low, high), t, image, keyframe)
+    self._mu_dev = None
+    self._update(det_state.with_center(self.state, mu_low, mu_high))
 
   @property
   def n_keyframes(self) -> int:
-    self._flush()
-    return self._kf.n
+    return self.state.n_keyframes
 
   @property
   def keyframes(self) -> np.ndarray:
     """Frame ids of the key frames."""
-    self._flush()
-    return self._t.view[self._kf.view]
+    s = self.state
+    return s.t.view[s.keyframes.view]
 
   @property
   def frame_ids(self) -> np.ndarray:
     """Frame ids of every frame in the map (warm-up frames included)."""
-    self._flush()
-    return np.r_[self._t.view, np.array([p[2] for p in self._pending], np.int64)]
+    s = self.state
+    return np.r_[s.t.view, np.array([p.t for p in s.pending], np.int64)]
 
   # ------------------------------------------------------------------ public streaming API
 
@@ -338,7 +238,7 @@ class LoopDetector:
     low_d, high_d = self.encoder.start(image)
     self._flush()   # the previous frame, while this one encodes
     # The first-stage search is queued behind the encoding, before the features come to the host.
-    started = self._start_search(low_d, high_d, len(self) - self._p.exclude)
+    started = self._start_search(low_d, high_d, len(self) - self.params.exclude)
     low, high = to_host(low_d, high_d)
     return self._add(low[0], high[0], t, image, started, defer=True).detection
 
@@ -363,63 +263,19 @@ class LoopDetector:
     self._flush()
     return self._add(low, high, t, image, None)
 
-  def _add(self, low, high, t, image, started, defer: bool = False) -> Lookup:
-    n = len(self)
-    frame = self._checked_frame(low, high, t, image)
-    res = self._lookup(frame[0], frame[1], max_frame=n - self._p.exclude, query_t=frame[2], image=image,
-                       started=started)
-    if defer:
-      self._deferred = frame + (None,)
-    else:
-      self._store(*frame, None)
-    return res
-
   def query_features(self, low, high, image=None, query_t: int | None = None) -> Lookup:
     """`query` for precomputed raw encoder features."""
     self._flush()
-    return self._lookup(low, high, max_frame=len(self) - 1,
-                        query_t=self._n_queries if query_t is None else int(query_t), image=image, in_sequence=False)
+    return self._query(low, high, max_frame=len(self) - 1,
+                       query_t=self._state.n_queries if query_t is None else int(query_t), image=image,
+                       in_sequence=False)
 
   def insert_features(self, low, high, t: int | None = None, image=None, keyframe: bool | None = None) -> None:
     """Appends a frame (raw encoder features) to Data(L), and to Data(H) when it is a key frame.
 
     keyframe: None = seed 001's beta rule; True / False force the decision."""
     self._flush()
-    self._store(*self._checked_frame(low, high, t, image), keyframe)
-
-  def _checked_frame(self, low, high, t, image) -> tuple:
-    """(low, high, t, image) of a frame about to be stored (flattened; t defaults to the frame index;
-    image kept only for geometric verification), or a one-line error."""
-    low = np.asarray(low, np.float32).reshape(-1)
-    high = np.asarray(high, np.float32).reshape(-1)
-    t = len(self) if t is None else int(t)
-    last = self._pending[-1][2] if self._pending else (int(self._t.view[-1]) if self._low.n else None)
-    require(last is None or t > last, f"LoopDetector: frame id t={t} must increase (last was {last})")
-    return low, high, t, (None if not self._p.geometric or image is None else np.asarray(image, np.uint8))
-
-  def _store(self, low, high, t: int, image, keyframe: bool | None) -> None:
-    if self._p.center == "mean" and self._mu is None:
-      self._pending.append((low, high, t, image, keyframe))
-      if len(self._pending) >= self._p.center_frames:
-        self._finish_warmup()
-      return
-    self._insert(*self._centred(low, high), t, image, keyframe)
-
-  def _insert(self, low, high, t: int, image, keyframe: bool | None) -> None:
-    n = self._low.n
-    if keyframe is None:
-      keyframe = self._is_keyframe(low, high)
-    elif keyframe:
-      self._ref_pending = True
-    self._low.append(low)
-    self._t.append(t)
-    if self._low_index is not None:
-      self._low_index.add(low[None])
-    if keyframe:
-      self._kf.append(n)
-      self._high_index.add(high[None])
-    if self._p.geometric:
-      self._images.append(image)
+    self._update(det_state.insert(self.params, self._state, *self._checked_frame(low, high, t, image), keyframe))
 
   def prepare_frame(self, image_HxW: np.ndarray) -> np.ndarray:
     """A grey frame as the map stores it: uint8, dynamic objects masked and filled (advances the masker)."""
@@ -428,253 +284,87 @@ class LoopDetector:
       a = np.asarray(image_HxW, np.float32)
       image_HxW = np.clip(np.rint(a * 255.0 if a.max() <= 1.0 else a), 0, 255).astype(np.uint8)
     mask = self.masker(image_HxW)
-    return masking.fill(image_HxW, mask, self._p.fill)
+    return masking.fill(image_HxW, mask, self.config.fill)
 
   # ------------------------------------------------------------------ internals
 
-  def _is_keyframe(self, low, high) -> bool:
-    """Seed 001, Fig. 2: first frame = key frame; the frame after a key frame = reference;
-    a frame less similar than beta to the reference = key frame."""
-    desc = low if self._p.keyframe_feature == "low" else high
-    if self._low.n == 0:
-      self._ref_pending = True
-      return True
-    if self._ref_pending:
-      self._ref, self._ref_pending = desc.copy(), False
-      return False
-    if float(desc @ self._ref) < self._p.beta:
-      self._ref_pending = True
-      return True
-    return False
+  def _add(self, low, high, t, image, started, defer: bool = False) -> Lookup:
+    n = len(self)
+    frame = self._checked_frame(low, high, t, image)
+    found = self._query(frame[0], frame[1], max_frame=n - self.params.exclude, query_t=frame[2], image=image,
+                        started=started)
+    if defer:
+      self._deferred = frame
+    else:
+      self._update(det_state.insert(self.params, self._state, *frame))
+    return found
 
-  def _keyframes_by(self, max_frame: int) -> int:
-    """How many key frames start by frame index max_frame (those Data(H) may return)."""
-    return int(np.searchsorted(self._kf.view, max_frame, side="right"))
+  def _checked_frame(self, low, high, t, image) -> tuple:
+    """(low, high, t, image) of a frame about to be stored (flattened; t defaults to the frame index;
+    image kept only for geometric verification), or a one-line error."""
+    low = np.asarray(low, np.float32).reshape(-1)
+    high = np.asarray(high, np.float32).reshape(-1)
+    s = self._state
+    t = len(self) if t is None else int(t)
+    last = s.pending[-1].t if s.pending else (int(s.t.view[-1]) if s.t.n else None)
+    require(last is None or t > last, f"LoopDetector: frame id t={t} must increase (last was {last})")
+    return low, high, t, (None if not self.params.geometric or image is None else np.asarray(image, np.uint8))
+
+  def _query(self, low, high, *, max_frame: int, query_t: int, image, started=None, in_sequence: bool = True) -> Lookup:
+    p, s = self.params, self._state
+    first_stage = None
+    if p.mode != "sequence" and max_frame >= 0 and s.n_frames:
+      if s.pending:   # the warm-up ends with the first query that needs the map
+        self._update(det_state.finish_warmup(p, s))
+      first_stage = started() if started is not None else self._search_first_stage(low, high, max_frame)
+    state, found = det_state.query(p, self._state, low, high, max_frame=max_frame, query_t=query_t, image=image,
+                                   in_sequence=in_sequence, first_stage=first_stage, orb=self._orb)
+    if found.verify_skipped is not None:
+      self.geometry_skipped = found.verify_skipped
+    self._update(state)
+    return found
+
+  def _search_first_stage(self, low, high, max_frame: int):
+    """The index's first-stage hits for a frame on the host (None: nothing to search)."""
+    p, s = self.params, self._state
+    low_c, high_c = det_state.centred(p, s, low, high)
+    if p.mode == "two_tier":
+      n_ok = det_state.keyframes_by(s, max_frame)
+      return self._high_index.search(high_c[None], min(p.top_k, n_ok), max_id=n_ok - 1) if n_ok else None
+    return self._low_index.search(low_c[None], 1, max_id=max_frame)
 
   def _start_search(self, low_d, high_d, max_frame: int):
     """Dispatches the lookup's first-stage search (Data(H) in two_tier mode, Data(L) in single)
     for a frame whose features are still being computed on the device, centred there: returns
-    the waiting function for `_lookup`, or None when the lookup must search itself (nothing to
-    search, warm-up frames held back, or a backend without `search_started`)."""
-    if max_frame < 0 or self._pending or self._low.n == 0 or self._p.mode == "sequence":
+    the waiting function, or None when the lookup must search itself (nothing to search, warm-up
+    frames held back, or a backend without `search_started`)."""
+    p, s = self.params, self._state
+    if max_frame < 0 or s.pending or s.low.n == 0 or p.mode == "sequence":
       return None
-    if self._p.mode == "two_tier":
-      index, n_ok = self._high_index, self._keyframes_by(max_frame)
-      q, k, max_id = (low_d if self._p.data_h == "low" else high_d), min(self._p.top_k, n_ok), n_ok - 1
+    if p.mode == "two_tier":
+      index, n_ok = self._high_index, det_state.keyframes_by(s, max_frame)
+      q, k, max_id = (low_d if p.data_h == "low" else high_d), min(p.top_k, n_ok), n_ok - 1
       if n_ok == 0:
         return None
     else:
       index, q, k, max_id = self._low_index, low_d, 1, max_frame
     if not hasattr(index, "search_started"):
       return None
-    if self._p.center == "mean":
-      mu = self._mu_dev[0 if q is low_d else 1]
-      q = _centred_device(q, mu)
+    if p.center == "mean":
+      q = _centred_device(q, self._mu_dev[0 if q is low_d else 1])
     return index.search_started(q, k, max_id)
-
-  def _ranges(self, high, max_frame: int, started=None) -> np.ndarray | None:
-    """Frame indices of the ranges of the key frames with Data(H) similarity >= alpha."""
-    kf = self._kf.view
-    n_ok = self._keyframes_by(max_frame)
-    if n_ok == 0:
-      return None
-    k = min(self._p.top_k, n_ok)
-    scores, ids = started() if started is not None else self._high_index.search(high[None], k, max_id=n_ok - 1)
-    alpha = self._p.alpha
-    sel = [j for j, s in zip(ids[0].tolist(), scores[0].tolist()) if 0 <= j < n_ok and s >= alpha]
-    if not sel:
-      return None
-    # A handful of short ranges: Python sets beat numpy's per-call overhead here (~0.1 ms a frame).
-    m, frames = self._p.range_margin, set()
-    for i in sel:
-      end = int(kf[i + 1]) - 1 if i + 1 < len(kf) else self._low.n - 1
-      frames.update(range(max(0, int(kf[i]) - m), min(max_frame, end + m) + 1))
-    return np.array(sorted(frames), np.int64), len(sel)
-
-  def _lookup(self, low, high, *, max_frame: int, query_t: int, image, started=None,
-              in_sequence: bool = True) -> Lookup:
-    q = self._n_queries
-    self._n_queries += 1
-    if self._p.mode == "sequence":
-      return self._sequence_lookup(low, high, max_frame=max_frame, query_t=query_t, image=image,
-                                   in_sequence=in_sequence)
-    match, score, n_ranges = -1, -np.inf, 0
-    if max_frame >= 0 and len(self):
-      if self._pending:        # a query needs the map: the warm-up ends here
-        self._finish_warmup()
-      low, high = self._centred(low, high)
-      if self._p.mode == "two_tier":
-        found = self._ranges(high, max_frame, started)
-        if found is not None:
-          idx, n_ranges = found
-          # numpy's own loop, not BLAS: OpenBLAS threads keep spinning after a call and slow
-          # the next frame's XLA encoding (see index.hamming._sign_codes_device).
-          s = np.einsum("nd,d->n", self._low.view[idx], low)
-          b = int(np.argmax(s))
-          match, score = int(idx[b]), float(s[b])
-      else:
-        scores, ids = started() if started is not None else self._low_index.search(low[None], 1, max_id=max_frame)
-        j, s = int(np.asarray(ids)[0, 0]), float(np.asarray(scores)[0, 0])
-        if 0 <= j <= max_frame:
-          match, score, n_ranges = j, s, 1
-    # Temporal consistency over consecutive queries.
-    candidate = match >= 0 and score >= self._p.gamma
-    if candidate:
-      agree = (self._last_query is not None and self._last_query[0] == q - 1
-               and abs(match - self._last_query[1]) <= self._p.consistency_tol)
-      self._streak = self._streak + 1 if agree else 1
-      self._last_query = (q, match)
-    else:
-      self._streak = 0
-    detection = None
-    if candidate and self._streak >= self._p.consistency:
-      verified = None
-      if self._p.geometric:
-        verified = self._verify(image, match)
-      if not (self._p.geometric_required and verified is False):
-        detection = Detection(query=int(query_t), match=int(self._t.view[match]), score=score, verified=verified)
-    return Lookup(match=match, score=score, n_ranges=n_ranges, detection=detection)
-
-  def _sequence_lookup(self, low, high, *, max_frame: int, query_t: int, image, in_sequence: bool) -> Lookup:
-    """mode = sequence: see the module docstring. Candidates that could not reach the threshold
-    even with every feature an inlier are not verified (their score stays the sequence score)."""
-    if self._pending and max_frame >= 0:
-      self._finish_warmup()
-    n_ok = max_frame + 1 if (max_frame >= 0 and not self._pending) else 0
-    if n_ok:
-      low, _ = self._centred(low, high)
-      row = np.einsum("nd,d->n", self._low.view[:n_ok], low)   # numpy's loop, not BLAS (see _lookup)
-    else:
-      row = np.zeros(0, np.float32)
-    history = self._rows[in_sequence]
-    history.append(sequence.standardize_row(row))
-    del history[:-self._p.sequence]
-    seq = sequence.online_sequence_row(history, in_sequence=in_sequence, params=self._sequence)
-    match, score, verified = -1, -np.inf, None
-    finite = np.flatnonzero(np.isfinite(seq))
-    if len(finite):
-      if self._p.size_correction:
-        seq = seq - sequence.expected_best(seq[finite])
-      k = min(self._p.verify_top_k, len(finite))
-      top = finite[np.argpartition(-seq[finite], k - 1)[:k]]
-      top = top[np.argsort(-seq[top], kind="stable")]
-      check = self._p.geometric and self._geometry_usable(image)
-      query_features = None
-      own = self._low.n + len(self._pending) if in_sequence else None   # the index this frame will get
-      for j in top.tolist():
-        s, ok = float(seq[j]), None
-        if s + self._p.verify_weight <= score:
-          break   # sorted by s: neither this candidate nor a later one can beat the best, verified or not
-        if check and s + self._p.verify_weight >= self._p.threshold:
-          if query_features is None:
-            query_features = geometry.orb_features(image, self._geometry)
-            if own is not None:   # kept for when this frame is a later query's candidate
-              self._orb[own] = query_features
-          inliers = geometry.verify_features(query_features, self._frame_features(j), self._geometry)
-          s += self._p.verify_weight * geometry.inlier_score(inliers.inliers, self._geometry)
-          ok = inliers.verified
-        if s > score:
-          match, score, verified = j, s, ok
-    detection = None
-    if match >= 0 and score >= self._p.threshold and not (self._p.geometric_required and verified is False):
-      detection = Detection(query=int(query_t), match=int(self._t.view[match]), score=score, verified=verified)
-    return Lookup(match=match, score=score, n_ranges=int(match >= 0), detection=detection)
-
-  def _geometry_usable(self, image) -> bool:
-    if image is None or (self._images and self._images[-1] is None):
-      self.geometry_skipped = "no frames were given (features without image=), so loops are not verified"
-      return False
-    ok, why = geometry.usable(np.shape(image), self._geometry)
-    if not ok:
-      self.geometry_skipped = why
-    return ok
-
-  def _frame_features(self, j: int) -> geometry.Features:
-    if j not in self._orb:
-      self._orb[j] = geometry.orb_features(self._images[j], self._geometry)
-    return self._orb[j]
-
-  def _verify(self, image, match: int) -> bool | None:
-    if not self._geometry_usable(image) or self._images[match] is None:
-      return None
-    return geometry.verify_features(geometry.orb_features(image, self._geometry), self._frame_features(match),
-                                    self._geometry).verified
 
   # ------------------------------------------------------------------ persistence (mapstore.py: the file)
 
-  def state(self) -> tuple[dict, dict]:
-    """Everything a resumed stream needs: (JSON-able header, numpy arrays)."""
-    self._flush()   # the last add()'s frame, if not yet stored
-    header = {
-        "config": self.config.to_dict(), "fingerprint": self.encoder.fingerprint(),
-        "input_size": list(self.encoder.input_size), "dims": list(self.encoder.dims),
-        "n_frames": self._low.n, "n_keyframes": self.n_keyframes, "n_pending": len(self._pending),
-        "ref_pending": bool(self._ref_pending), "streak": int(self._streak), "n_queries": int(self._n_queries),
-        "last_query": None if self._last_query is None else [int(v) for v in self._last_query],
-    }
-    arrays = {"low": self._low.view, "t": self._t.view, "keyframes": self._kf.view,
-              "ref": np.zeros(0, np.float32) if self._ref is None else self._ref}
-    high = self._high_index.state()
-    arrays["high"] = high["vectors"]
-    if "scales" in high:
-      arrays["high_scales"] = high["scales"]
-    if self._mu is not None:
-      arrays["mu_low"], arrays["mu_high"] = self._mu
-    if self._pending:   # warm-up frames not yet in the map (raw features)
-      arrays["pending_low"] = np.stack([p[0] for p in self._pending])
-      arrays["pending_high"] = np.stack([p[1] for p in self._pending])
-      arrays["pending_t"] = np.array([p[2] for p in self._pending], np.int64)
-      arrays["pending_keyframe"] = np.array([-1 if p[4] is None else int(p[4]) for p in self._pending], np.int8)
-      if self._pending[0][3] is not None:
-        arrays["pending_images"] = np.stack([p[3] for p in self._pending])
-    if self._images and all(im is not None for im in self._images):
-      arrays["images"] = np.stack(self._images)
-    for key, history in (("rows_sequence", self._rows[True]), ("rows_queries", self._rows[False])):
-      if history:   # mode = sequence: the last queries' rows, so a resumed stream scores as an unbroken one
-        arrays[key] = np.concatenate(history).astype(np.float32)
-        arrays[key + "_lengths"] = np.array([len(r) for r in history], np.int64)
+  def save(self, path: str) -> None:
+    """Writes the whole map atomically (a crash keeps the previous file)."""
+    header, arrays = mapstore.to_arrays(self.state)
+    header.update({"config": self.config.to_dict(), "fingerprint": self.encoder.fingerprint(),
+                   "input_size": list(self.encoder.input_size), "dims": list(self.encoder.dims)})
     prev = self.masker.state() if hasattr(self.masker, "state") else None   # stateless maskers have none
     if prev is not None:
       arrays["motion_prev"] = prev
-    return header, arrays
-
-  def _restore(self, header: dict, arrays: dict, path: str) -> None:
-    """Fills this fresh detector with a saved `state()`."""
-    n, k = int(header["n_frames"]), int(header["n_keyframes"])
-    low, t, kf, high = arrays["low"], arrays["t"], arrays["keyframes"], arrays["high"]
-    require(low.shape[0] == n and t.shape == (n,) and kf.shape == (k,) and high.shape[0] == k,
-            f"{path}: the map's arrays disagree with its header (corrupt file); rebuild the map")
-    self._low.extend(low)
-    self._t.extend(t)
-    self._kf.extend(kf)
-    if k:
-      _restore_high(self._high_index, high, arrays.get("high_scales"), path)
-    if self._low_index is not None and n:
-      self._low_index.add(low)
-    for key, in_sequence in (("rows_sequence", True), ("rows_queries", False)):
-      if key in arrays:
-        ends = np.cumsum(arrays[key + "_lengths"])
-        self._rows[in_sequence] = [np.asarray(r, np.float32) for r in np.split(arrays[key], ends[:-1])]
-    if self.config.geometric.enabled:   # a map saved without frames resumes with its loops unverified
-      self._images = list(arrays["images"]) if "images" in arrays else [None] * n
-    if "mu_low" in arrays:
-      self.set_center(arrays["mu_low"], arrays["mu_high"])
-    for i in range(int(header.get("n_pending", 0))):
-      keyframe = int(arrays["pending_keyframe"][i])
-      self._pending.append((arrays["pending_low"][i], arrays["pending_high"][i], int(arrays["pending_t"][i]),
-                            arrays["pending_images"][i] if "pending_images" in arrays else None,
-                            None if keyframe < 0 else bool(keyframe)))
-    self._ref = arrays["ref"] if arrays["ref"].size else None
-    self._ref_pending = bool(header["ref_pending"])
-    self._streak = int(header["streak"])
-    self._n_queries = int(header["n_queries"])
-    self._last_query = None if header["last_query"] is None else tuple(header["last_query"])
-    if "motion_prev" in arrays and hasattr(self.masker, "restore"):
-      self.masker.restore(arrays["motion_prev"])
-
-  def save(self, path: str) -> None:
-    """Writes the whole map atomically (a crash keeps the previous file)."""
-    mapstore.write_map(path, *self.state())
+    mapstore.write_map(path, header, arrays)
 
   @classmethod
   def load(cls, path: str, model, *, masker=None, config_overrides: dict | None = None) -> "LoopDetector":
@@ -692,7 +382,9 @@ class LoopDetector:
     require(encoder.fingerprint() == header["fingerprint"],
             f"{path}: the map was built by a different model (parameters differ); pass the workdir that built it")
     det = cls(config, encoder, masker=masker)
-    det._restore(header, arrays, path)
+    det._set_state(mapstore.from_arrays(det.params, header, arrays, path, *encoder.dims))
+    if "motion_prev" in arrays and hasattr(det.masker, "restore"):
+      det.masker.restore(arrays["motion_prev"])
     return det
 
 
@@ -702,14 +394,3 @@ def save_map(detector: LoopDetector, path: str) -> None:
 
 def load_map(path: str, model, *, masker=None, config_overrides: dict | None = None) -> LoopDetector:
   return LoopDetector.load(path, model, masker=masker, config_overrides=config_overrides)
-
-
-def _restore_high(index, high: np.ndarray, scales, path: str) -> None:
-  """Data(H) back into the detector's index: bit for bit when the index stores the saved dtype,
-  else (a backend or dtype override on resume) from the dequantised float32 rows."""
-  require(high.dtype != np.int8 or (scales is not None and scales.shape == (len(high),)),
-          f"{path}: the map's int8 Data(H) has no per-row scales (corrupt file); rebuild the map")
-  if isinstance(index, ExactIndex) and high.dtype == np.dtype(index.dtype):
-    index.add_stored(high, scales)
-  else:
-    index.add(dequantize(high, scales))

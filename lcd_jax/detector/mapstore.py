@@ -1,10 +1,11 @@
 """Save / load of a detector's whole map, so that a robot resumes where it stopped.
 
-One `.npz` file (no pickles): a JSON header (format, version, config, model
-fingerprint, streaming state) and the arrays: Data(L) descriptors and frame ids
-of every frame, key-frame indices and their Data(H) features, the reference
-descriptor, the frames kept for geometric verification and the motion masker's
-previous frame. Data(H) is saved in the index's storage dtype (int8 rows with their
+One `.npz` file (no pickles) holding a `DetectorState` (state.py) as it is: a JSON header
+(format, version, config, model fingerprint, the state's scalars) and the arrays: Data(L)
+descriptors and frame ids of every frame, key-frame indices and their Data(H) features, the
+reference descriptor, warm-up frames, the last queries' sequence rows, the frames kept for
+geometric verification and the motion masker's previous frame. `to_arrays` / `from_arrays`
+are the state <-> file mapping. Data(H) is saved in the index's storage dtype (int8 rows with their
 scales by default: version 2; version 1 maps held float32 and still load). Written
 with `lcd_jax.io_utils.atomic_save_npz` (temp file + os.replace), so a crash during
 a save leaves the previous map intact.
@@ -12,21 +13,23 @@ a save leaves the previous map intact.
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import os
 
 import numpy as np
 
 from lcd_jax import io_utils
+from lcd_jax.detector import state as det_state
 from lcd_jax.errors import LcdError, require
+from lcd_jax.index import dequantize, quantize
 
-FORMAT = "lcd_jax.detector_map"   # what the file holds is `LoopDetector.state()`
+FORMAT = "lcd_jax.detector_map"
 VERSION = 2
 READABLE_VERSIONS = (1, 2)
 
 
 def write_map(path: str, header: dict, arrays: dict) -> None:
-  """Writes a detector's state (`LoopDetector.state()`: JSON-able header, numpy arrays) atomically."""
+  """Writes a map (JSON-able header fields, numpy arrays: `to_arrays` and the detector's own) atomically."""
   io_utils.atomic_save_npz(path, header=np.array(json.dumps({"format": FORMAT, "version": VERSION, **header})),
                            **arrays)
 
@@ -62,3 +65,69 @@ def _header(z, path: str) -> dict:
   require(header.get("version") in READABLE_VERSIONS,
           f"{path}: map format version {header.get('version')} is not one of {READABLE_VERSIONS}; rebuild the map")
   return header
+
+
+def to_arrays(state: det_state.DetectorState) -> tuple[dict, dict]:
+  """The state as (JSON-able header fields, numpy arrays): what the map file holds besides the
+  config, the model's fingerprint and the masker's state."""
+  header = {"n_frames": state.low.n, "n_keyframes": state.keyframes.n, "n_pending": len(state.pending),
+            "ref_pending": bool(state.ref_pending), "streak": int(state.streak), "n_queries": int(state.n_queries),
+            "last_query": None if state.last_query is None else [int(v) for v in state.last_query]}
+  arrays = {"low": state.low.view, "t": state.t.view, "keyframes": state.keyframes.view,
+            "ref": np.zeros(0, np.float32) if state.ref is None else state.ref, "high": state.high.view}
+  if state.high_scales is not None:
+    arrays["high_scales"] = state.high_scales.view
+  if state.mu is not None:
+    arrays["mu_low"], arrays["mu_high"] = state.mu
+  if state.pending:
+    arrays["pending_low"] = np.stack([p.low for p in state.pending])
+    arrays["pending_high"] = np.stack([p.high for p in state.pending])
+    arrays["pending_t"] = np.array([p.t for p in state.pending], np.int64)
+    arrays["pending_keyframe"] = np.array([-1 if p.keyframe is None else int(p.keyframe) for p in state.pending], np.int8)
+    if state.pending[0].image is not None:
+      arrays["pending_images"] = np.stack([p.image for p in state.pending])
+  images = state.images.view
+  if len(images) and all(im is not None for im in images):
+    arrays["images"] = np.stack(list(images))
+  for key, history in (("rows_sequence", state.history), ("rows_queries", state.query_history)):
+    if history:   # mode = sequence: the last queries' rows, so a resumed stream scores as an unbroken one
+      arrays[key] = np.concatenate(history).astype(np.float32)
+      arrays[key + "_lengths"] = np.array([len(r) for r in history], np.int64)
+  return header, arrays
+
+
+def from_arrays(params: det_state.DetectorParams, header: dict, arrays: dict, path: str, d_low: int,
+                d_high: int) -> det_state.DetectorState:
+  """Inverse of `to_arrays` (Data(H) re-stored when the params' dtype differs from the file's)."""
+  n, k = int(header["n_frames"]), int(header["n_keyframes"])
+  low, t, kf, high = arrays["low"], arrays["t"], arrays["keyframes"], arrays["high"]
+  require(low.shape[0] == n and t.shape == (n,) and kf.shape == (k,) and high.shape[0] == k,
+          f"{path}: the map's arrays disagree with its header (corrupt file); rebuild the map")
+  scales = arrays.get("high_scales")
+  require(high.dtype != np.int8 or (scales is not None and scales.shape == (len(high),)),
+          f"{path}: the map's int8 Data(H) has no per-row scales (corrupt file); rebuild the map")
+  if high.dtype != np.dtype(params.high_dtype):
+    high, scales = quantize(dequantize(high, scales if high.dtype == np.int8 else None), params.high_dtype)
+  state = det_state.empty(params, d_low, d_high)
+  images = list(arrays["images"]) if (params.geometric and "images" in arrays) else [None] * n
+  histories = {}
+  for key, name in (("rows_sequence", "history"), ("rows_queries", "query_history")):
+    if key in arrays:
+      ends = np.cumsum(arrays[key + "_lengths"])
+      histories[name] = tuple(np.asarray(r, np.float32) for r in np.split(arrays[key], ends[:-1]))
+  pending = tuple(
+      det_state.Pending(arrays["pending_low"][i], arrays["pending_high"][i], int(arrays["pending_t"][i]),
+              arrays["pending_images"][i] if "pending_images" in arrays else None,
+              None if int(arrays["pending_keyframe"][i]) < 0 else bool(arrays["pending_keyframe"][i]))
+      for i in range(int(header.get("n_pending", 0))))
+  state = dataclasses.replace(
+      state, low=state.low.extend(low), t=state.t.extend(t), keyframes=state.keyframes.extend(kf),
+      images=state.images.extend(images), high=state.high.extend(high),
+      high_scales=None if state.high_scales is None else state.high_scales.extend(scales),
+      ref=arrays["ref"] if arrays["ref"].size else None, ref_pending=bool(header["ref_pending"]),
+      streak=int(header["streak"]), n_queries=int(header["n_queries"]),
+      last_query=None if header["last_query"] is None else tuple(header["last_query"]), pending=pending,
+      **histories)
+  if "mu_low" in arrays:
+    state = det_state.with_center(state, arrays["mu_low"], arrays["mu_high"])
+  return state

@@ -10,7 +10,7 @@ import numpy as np
 
 from lcd_jax.errors import LcdError, require
 from lcd_jax.index.common import _MIN_CHUNK, _QUERY_BLOCK, _as_rows, _check_dim, _empty_result, _next_pow2, _sync_chunks, to_host
-from lcd_jax.index.exact import ExactIndex, _chunk_meta, _merge, _search_inputs, _unpack
+from lcd_jax.index.exact import _chunk_meta, _merge, _search_inputs, _unpack
 
 _HAMMING_GROUP = 32          # rows per group in the shortlist's two-level selection
 _HAMMING_CHUNK = 1 << 20     # rows per device chunk of codes (32 MB at 256 bits; 1M rows in one call)
@@ -269,7 +269,6 @@ class HammingIndex:
     k, q, max_ids = _search_inputs(self, q_MxD, k, max_id)
     if max_ids is None:
       return _empty_result(len(q), k)
-    m = len(q)
     cand = self._shortlist(np.asarray(_sign_codes_device(q, self._proj)), max_ids, max(self.shortlist, k))
     ok = cand >= 0
     rows = self._rows[np.where(ok, cand, 0)]                        # (M, S, D)

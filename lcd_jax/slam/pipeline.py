@@ -15,7 +15,7 @@ import dataclasses
 import numpy as np
 from tqdm import tqdm
 
-from lcd_jax import geometry, se2
+from lcd_jax import geometry
 from lcd_jax.errors import require
 from lcd_jax.slam import posegraph, relpose, trajectory
 

@@ -1,0 +1,438 @@
+"""The loop detector's state, and the pure steps over it.
+
+`DetectorState` is everything a detector remembers, as arrays and scalars. The steps are
+functions of (params, state, one frame's features) that return a new state and what the frame
+found, leaving the state they were given as it was:
+
+    state = insert(params, state, low, high, t, image)                 # a frame into the map
+    state, lookup = query(params, state, low, high, max_frame=..., query_t=..., image=...)
+    state, lookup = add(params, state, low, high, t, image)            # query, then insert
+
+`LoopDetector` (detector.py) is a thin wrapper: it masks and encodes frames, keeps search
+indexes that mirror `state.high` / `state.low`, overlaps their search with the encoding, and
+hands those hits to `query` as `first_stage`; without them `query` searches the state itself.
+The map file (mapstore.py) holds a state as it is.
+
+Arrays grow by appending. `Rows` lets a state and the next one share a buffer: an append
+writes past the end of the older state's rows (which it never reads), so it costs O(1) and
+every older state still holds what it held; appending to an older state a second time copies
+the buffer first.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from lcd_jax import geometry
+from lcd_jax.eval import sequence
+from lcd_jax.index import dequantize, quantize
+
+MODES = ("sequence", "two_tier", "single")
+
+
+# ----------------------------------------------------------------------------- growable rows
+
+@dataclasses.dataclass(frozen=True)
+class Rows:
+  """The first `n` rows of a shared buffer (see the module docstring)."""
+  buffer: np.ndarray
+  n: int
+  end: list   # [rows written to the buffer so far], shared by every Rows of this buffer
+
+  @classmethod
+  def empty(cls, shape=(), dtype=np.float32, capacity: int = 1024) -> "Rows":
+    return cls(_blank((capacity,) + tuple(shape), dtype), 0, [0])
+
+  @property
+  def view(self) -> np.ndarray:
+    return self.buffer[:self.n]
+
+  def __len__(self) -> int:
+    return self.n
+
+  def extend(self, rows) -> "Rows":
+    need = self.n + len(rows)
+    buf, end = self.buffer, self.end
+    if end[0] != self.n or need > len(buf):   # a second append to this state, or a full buffer
+      buf = _blank((max(need, 2 * len(buf), 1),) + buf.shape[1:], buf.dtype)
+      buf[:self.n] = self.buffer[:self.n]
+      end = [self.n]
+    if buf.dtype == object:   # frames, or None where none was kept
+      for i, row in enumerate(rows):
+        buf[self.n + i] = row
+    else:
+      buf[self.n:need] = np.asarray(rows, buf.dtype)
+    end[0] = need
+    return Rows(buf, need, end)
+
+  def append(self, row) -> "Rows":
+    return self.extend([row] if self.buffer.dtype == object else np.asarray(row, self.buffer.dtype)[None])
+
+
+def _blank(shape, dtype) -> np.ndarray:
+  return np.full(shape, None, object) if np.dtype(dtype) == object else np.zeros(shape, dtype)
+
+
+# ----------------------------------------------------------------------------- params and state
+
+@dataclasses.dataclass(frozen=True)
+class DetectorParams:
+  """The config's per-frame values as plain Python scalars (a ConfigDict attribute costs ~2 us:
+  ~40 us a frame over the ~20 reads of one step), and the derived geometry / sequence settings."""
+  mode: str
+  alpha: float
+  beta: float
+  gamma: float
+  exclude: int
+  top_k: int
+  range_margin: int
+  consistency: int
+  consistency_tol: int
+  data_h: str
+  keyframe_feature: str
+  center: str
+  center_frames: int
+  sequence: int
+  verify_top_k: int
+  verify_weight: float
+  threshold: float
+  size_correction: bool
+  geometric: bool
+  geometric_required: bool
+  high_dtype: str                      # how Data(H) rows are stored (the exact index's dtype; else float32)
+  geometry: geometry.GeometricParams
+  sequence_params: sequence.SequenceParams
+
+  @classmethod
+  def of(cls, c) -> "DetectorParams":
+    names = [f.name for f in dataclasses.fields(cls)
+             if f.name not in ("geometric", "geometric_required", "high_dtype", "geometry", "sequence_params")]
+    cast = {f.name: f.type for f in dataclasses.fields(cls)}
+    kinds = {"str": str, "float": float, "int": int, "bool": bool}
+    values = {k: kinds[cast[k]](c[k]) for k in names}
+    return cls(**values, geometric=bool(c.geometric.enabled), geometric_required=bool(c.geometric.required),
+               high_dtype=str(c.data_h_dtype) if c.index == "exact" else "float32",
+               geometry=geometry.GeometricParams.of(c.geometric),
+               sequence_params=sequence.SequenceParams(length=int(c.sequence)))
+
+
+@dataclasses.dataclass(frozen=True)
+class Pending:
+  """A warm-up frame, held (raw features) until the centring mean is known."""
+  low: np.ndarray
+  high: np.ndarray
+  t: int
+  image: np.ndarray | None
+  keyframe: bool | None
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectorState:
+  """Everything the detector remembers. Frame index = position in `low` / `t` / `images`."""
+  low: Rows                  # (N, D) Data(L): every frame's descriptor, centred as compared
+  t: Rows                    # (N,) frame ids
+  images: Rows               # (N,) object: frames kept for geometric verification (None if not kept)
+  keyframes: Rows            # (K,) frame indices of the key frames
+  high: Rows                 # (K, D_h) Data(H), in `params.high_dtype`
+  high_scales: Rows | None   # (K,) per-row scales of int8 Data(H), else None
+  ref: np.ndarray | None = None        # descriptor of the reference frame (seed 001's key frames)
+  ref_pending: bool = False            # the next frame becomes the reference
+  history: tuple = ()                  # mode sequence: the last in-sequence queries' standardised rows
+  query_history: tuple = ()            # ... of the cross-traversal queries
+  streak: int = 0                      # consecutive agreeing candidates (two_tier / single)
+  last_query: tuple | None = None      # (query number, match index) of the last candidate
+  n_queries: int = 0
+  mu: tuple | None = None              # (mu_low, mu_high) features are centred on (center = mean)
+  pending: tuple = ()                  # warm-up frames, until the mean is known
+
+  @property
+  def n_frames(self) -> int:
+    return self.low.n + len(self.pending)
+
+  @property
+  def n_keyframes(self) -> int:
+    return self.keyframes.n
+
+  def high_rows(self, stop: int | None = None) -> np.ndarray:
+    """Data(H) rows [0, stop) as float32."""
+    stored = self.high.view[:stop]
+    return dequantize(stored, None if self.high_scales is None else self.high_scales.view[:stop])
+
+
+def empty(params: DetectorParams, d_low: int, d_high: int) -> DetectorState:
+  d_h = d_low if params.data_h == "low" else d_high
+  return DetectorState(low=Rows.empty((d_low,)), t=Rows.empty((), np.int64), images=Rows.empty((), object),
+                       keyframes=Rows.empty((), np.int64), high=Rows.empty((d_h,), params.high_dtype),
+                       high_scales=Rows.empty(()) if params.high_dtype == "int8" else None)
+
+
+@dataclasses.dataclass(frozen=True)
+class Detection:
+  """A reported loop: frame `query` revisits frame `match` (frame ids `t`).
+
+  score: the pair's score; verified: the geometric check's verdict, or None when it was not run."""
+  query: int
+  match: int
+  score: float
+  verified: bool | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Lookup:
+  """Everything one query found (for evaluation): the best match (`match` = frame index, -1 if
+  none), its score, how many key frames passed alpha (two_tier), the reported detection, and why
+  the frame could not be verified (None when it could, or was not asked to be)."""
+  match: int
+  score: float
+  n_ranges: int
+  detection: Detection | None
+  verify_skipped: str | None = None
+
+
+# ----------------------------------------------------------------------------- centring and insertion
+
+def with_center(state: DetectorState, mu_low, mu_high) -> DetectorState:
+  return dataclasses.replace(state, mu=(np.asarray(mu_low, np.float32).reshape(-1),
+                                        np.asarray(mu_high, np.float32).reshape(-1)))
+
+
+def centred(params: DetectorParams, state: DetectorState, low, high) -> tuple[np.ndarray, np.ndarray]:
+  """Raw encoder features -> the stored / compared form (centred and re-normalised when center =
+  mean); (low, Data(H) feature): data_h = low (the default) stores the low descriptor in Data(H) too."""
+  low = np.asarray(low, np.float32).reshape(-1)
+  high = np.asarray(high, np.float32).reshape(-1)
+  if params.center == "mean":
+    mu_low, mu_high = state.mu
+    low, high = low - mu_low, high - mu_high
+    low, high = low / max(float(np.linalg.norm(low)), 1e-8), high / max(float(np.linalg.norm(high)), 1e-8)
+  return (low, low) if params.data_h == "low" else (low, high)
+
+
+def insert(params: DetectorParams, state: DetectorState, low, high, t: int, image=None,
+           keyframe: bool | None = None) -> DetectorState:
+  """Appends a frame (raw features) to Data(L), and to Data(H) when it is a key frame
+  (keyframe: None = seed 001's beta rule; True / False force it). Warm-up frames wait for the mean."""
+  if params.center == "mean" and state.mu is None:
+    state = dataclasses.replace(state, pending=state.pending + (Pending(low, high, int(t), image, keyframe),))
+    return finish_warmup(params, state) if len(state.pending) >= params.center_frames else state
+  return _insert_centred(params, state, *centred(params, state, low, high), int(t), image, keyframe)
+
+
+def finish_warmup(params: DetectorParams, state: DetectorState) -> DetectorState:
+  """Fixes the mean from the held-back frames (unless known) and inserts them."""
+  if state.mu is None and state.pending:
+    state = with_center(state, np.mean([p.low for p in state.pending], axis=0),
+                        np.mean([p.high for p in state.pending], axis=0))
+  pending, state = state.pending, dataclasses.replace(state, pending=())
+  for p in pending:
+    state = _insert_centred(params, state, *centred(params, state, p.low, p.high), p.t, p.image, p.keyframe)
+  return state
+
+
+def _is_keyframe(params: DetectorParams, state: DetectorState, low, high) -> tuple[bool, DetectorState]:
+  """Seed 001, Fig. 2: first frame = key frame; the frame after a key frame = reference; a frame
+  less similar than beta to the reference = key frame."""
+  desc = low if params.keyframe_feature == "low" else high
+  if state.low.n == 0:
+    return True, dataclasses.replace(state, ref_pending=True)
+  if state.ref_pending:
+    return False, dataclasses.replace(state, ref=desc.copy(), ref_pending=False)
+  if float(desc @ state.ref) < params.beta:
+    return True, dataclasses.replace(state, ref_pending=True)
+  return False, state
+
+
+def _insert_centred(params, state, low, high, t: int, image, keyframe) -> DetectorState:
+  n = state.low.n
+  if keyframe is None:
+    keyframe, state = _is_keyframe(params, state, low, high)
+  elif keyframe:
+    state = dataclasses.replace(state, ref_pending=True)
+  changes = {"low": state.low.append(low), "t": state.t.append(t),
+             "images": state.images.append(image if params.geometric else None)}
+  if keyframe:
+    stored, scale = quantize(high[None], params.high_dtype)
+    changes.update(keyframes=state.keyframes.append(n), high=state.high.extend(stored))
+    if state.high_scales is not None:
+      changes["high_scales"] = state.high_scales.extend(scale)
+  return dataclasses.replace(state, **changes)
+
+
+# ----------------------------------------------------------------------------- lookup
+
+class OrbCache:
+  """ORB features of stored frames, computed on first use (a memo over `state.images`: it never
+  changes a result, so the steps stay pure)."""
+
+  def __init__(self, params: geometry.GeometricParams):
+    self.params = params
+    self._features: dict[int, geometry.Features] = {}
+
+  def of_frame(self, state: DetectorState, j: int) -> geometry.Features:
+    if j not in self._features:
+      self._features[j] = geometry.orb_features(state.images.view[j], self.params)
+    return self._features[j]
+
+  def of_image(self, image, keep_as: int | None = None) -> geometry.Features:
+    f = geometry.orb_features(image, self.params)
+    if keep_as is not None:
+      self._features[keep_as] = f
+    return f
+
+
+def keyframes_by(state: DetectorState, max_frame: int) -> int:
+  """How many key frames start by frame index max_frame (those Data(H) may return)."""
+  return int(np.searchsorted(state.keyframes.view, max_frame, side="right"))
+
+
+def query(params: DetectorParams, state: DetectorState, low, high, *, max_frame: int, query_t: int, image=None,
+          in_sequence: bool = True, first_stage=None, orb: OrbCache | None = None) -> tuple[DetectorState, Lookup]:
+  """Looks a frame (raw features) up among the frames with index <= max_frame, without storing it.
+
+  first_stage: the first search's (scores (1, k), ids (1, k)), already run by the caller's index
+  (Data(H) in two_tier mode, Data(L) in single); None = searched here. orb: ORB features of stored
+  frames (made here when None)."""
+  q = state.n_queries
+  state = dataclasses.replace(state, n_queries=q + 1)
+  if state.pending and max_frame >= 0:   # a query needs the map: the warm-up ends here
+    state = finish_warmup(params, state)
+  if params.mode == "sequence":
+    return _sequence_query(params, state, low, high, max_frame=max_frame, query_t=query_t, image=image,
+                           in_sequence=in_sequence, orb=orb or OrbCache(params.geometry))
+  match, score, n_ranges = -1, -np.inf, 0
+  if max_frame >= 0 and state.low.n:
+    low, high = centred(params, state, low, high)
+    if params.mode == "two_tier":
+      found = _ranges(params, state, high, max_frame, first_stage)
+      if found is not None:
+        idx, n_ranges = found
+        # numpy's own loop, not BLAS: OpenBLAS threads keep spinning after a call and slow
+        # the next frame's XLA encoding (see index.hamming._sign_codes_device).
+        s = np.einsum("nd,d->n", state.low.view[idx], low)
+        b = int(np.argmax(s))
+        match, score = int(idx[b]), float(s[b])
+    else:
+      scores, ids = first_stage if first_stage is not None else _top_k(state.low.view[:max_frame + 1], low, 1)
+      j, s = int(np.asarray(ids)[0, 0]), float(np.asarray(scores)[0, 0])
+      if 0 <= j <= max_frame:
+        match, score, n_ranges = j, s, 1
+  # Temporal consistency over consecutive queries.
+  candidate = match >= 0 and score >= params.gamma
+  if candidate:
+    agree = (state.last_query is not None and state.last_query[0] == q - 1
+             and abs(match - state.last_query[1]) <= params.consistency_tol)
+    state = dataclasses.replace(state, streak=state.streak + 1 if agree else 1, last_query=(q, match))
+  else:
+    state = dataclasses.replace(state, streak=0)
+  detection, skipped = None, None
+  if candidate and state.streak >= params.consistency:
+    verified = None
+    if params.geometric:
+      skipped = _unverifiable(params, state, image, match)
+      if skipped is None:
+        orb = orb or OrbCache(params.geometry)
+        verified = geometry.verify_features(orb.of_image(image), orb.of_frame(state, match), params.geometry).verified
+    if not (params.geometric_required and verified is False):
+      detection = Detection(query=int(query_t), match=int(state.t.view[match]), score=score, verified=verified)
+  return state, Lookup(match=match, score=score, n_ranges=n_ranges, detection=detection, verify_skipped=skipped)
+
+
+def _top_k(rows_NxD: np.ndarray, q_D: np.ndarray, k: int):
+  """(scores (1, k), ids (1, k)) of the k best rows by inner product (padded with -inf / -1)."""
+  s = np.einsum("nd,d->n", rows_NxD, q_D)
+  k_ = min(k, len(s))
+  top = np.argpartition(-s, k_ - 1)[:k_] if k_ else np.zeros(0, np.int64)
+  top = top[np.argsort(-s[top], kind="stable")]
+  scores, ids = np.full((1, k), -np.inf, np.float32), np.full((1, k), -1, np.int64)
+  scores[0, :k_], ids[0, :k_] = s[top], top
+  return scores, ids
+
+
+def _ranges(params, state, high, max_frame: int, first_stage):
+  """(frame indices of the ranges of the key frames with Data(H) similarity >= alpha, how many)."""
+  kf = state.keyframes.view
+  n_ok = keyframes_by(state, max_frame)
+  if n_ok == 0:
+    return None
+  k = min(params.top_k, n_ok)
+  scores, ids = first_stage if first_stage is not None else _top_k(state.high_rows(n_ok), high, k)
+  sel = [j for j, s in zip(np.asarray(ids)[0].tolist(), np.asarray(scores)[0].tolist())
+         if 0 <= j < n_ok and s >= params.alpha]
+  if not sel:
+    return None
+  # A handful of short ranges: Python sets beat numpy's per-call overhead here (~0.1 ms a frame).
+  m, frames = params.range_margin, set()
+  for i in sel:
+    end = int(kf[i + 1]) - 1 if i + 1 < len(kf) else state.low.n - 1
+    frames.update(range(max(0, int(kf[i]) - m), min(max_frame, end + m) + 1))
+  return np.array(sorted(frames), np.int64), len(sel)
+
+
+def _unverifiable(params, state, image, match: int | None = None) -> str | None:
+  """Why this query cannot be verified (None: it can)."""
+  if image is None or (state.images.n and state.images.view[-1] is None) or (
+      match is not None and state.images.view[match] is None):
+    return "no frames were given (features without image=), so loops are not verified"
+  ok, why = geometry.usable(np.shape(image), params.geometry)
+  return None if ok else why
+
+
+def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, image, in_sequence: bool,
+                    orb: OrbCache) -> tuple[DetectorState, Lookup]:
+  """mode = sequence: the Data(L) row over every allowed frame, standardised, sequence-matched over
+  the last `sequence` queries, size-corrected; its top candidates verified. Candidates that could
+  not reach the threshold even with every feature an inlier are not verified (their score stays the
+  sequence score)."""
+  n_ok = max_frame + 1 if (max_frame >= 0 and not state.pending) else 0
+  if n_ok:
+    low, _ = centred(params, state, low, high)
+    row = np.einsum("nd,d->n", state.low.view[:n_ok], low)   # numpy's loop, not BLAS (see query)
+  else:
+    row = np.zeros(0, np.float32)
+  key = "history" if in_sequence else "query_history"
+  history = (getattr(state, key) + (sequence.standardize_row(row),))[-params.sequence:]
+  state = dataclasses.replace(state, **{key: history})
+  seq = sequence.online_sequence_row(list(history), in_sequence=in_sequence, params=params.sequence_params)
+  match, score, verified, skipped = -1, -np.inf, None, None
+  finite = np.flatnonzero(np.isfinite(seq))
+  if len(finite):
+    if params.size_correction:
+      seq = seq - sequence.expected_best(seq[finite])
+    k = min(params.verify_top_k, len(finite))
+    top = finite[np.argpartition(-seq[finite], k - 1)[:k]]
+    top = top[np.argsort(-seq[top], kind="stable")]
+    check = False
+    if params.geometric:
+      skipped = _unverifiable(params, state, image)
+      check = skipped is None
+    query_features = None
+    own = state.n_frames if in_sequence else None   # the index this frame will get
+    for j in top.tolist():
+      s, ok = float(seq[j]), None
+      if s + params.verify_weight <= score:
+        break   # sorted by s: neither this candidate nor a later one can beat the best, verified or not
+      if check and s + params.verify_weight >= params.threshold:
+        if query_features is None:   # kept for when this frame is a later query's candidate
+          query_features = orb.of_image(image, keep_as=own)
+        inliers = geometry.verify_features(query_features, orb.of_frame(state, j), params.geometry)
+        s += params.verify_weight * geometry.inlier_score(inliers.inliers, params.geometry)
+        ok = inliers.verified
+      if s > score:
+        match, score, verified = j, s, ok
+  detection = None
+  if match >= 0 and score >= params.threshold and not (params.geometric_required and verified is False):
+    detection = Detection(query=int(query_t), match=int(state.t.view[match]), score=score, verified=verified)
+  return state, Lookup(match=match, score=score, n_ranges=int(match >= 0), detection=detection,
+                       verify_skipped=skipped)
+
+
+def add(params: DetectorParams, state: DetectorState, low, high, t: int | None = None, image=None, *,
+        first_stage=None, orb: OrbCache | None = None) -> tuple[DetectorState, Lookup]:
+  """One frame of an in-sequence stream: query the frames older than the exclusion window, then insert it."""
+  n = state.n_frames
+  t = n if t is None else int(t)
+  state, found = query(params, state, low, high, max_frame=n - params.exclude, query_t=t, image=image,
+                       first_stage=first_stage, orb=orb)
+  return insert(params, state, low, high, t, image), found

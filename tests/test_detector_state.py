@@ -1,0 +1,118 @@
+"""The detector's state and its pure steps (lcd_jax/detector/state.py): a step leaves the state it
+was given as it was, the steps without any index equal `LoopDetector` (which hands them its
+indexes' hits), and a state survives the map file's arrays."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from lcd_jax.detector import LoopDetector
+from lcd_jax.detector import mapstore
+from lcd_jax.detector import state as S
+from tests.test_detector import ROUTE_CFG, _revisited_route, encoder, make  # noqa: F401 (fixture)
+
+
+def test_rows_share_a_buffer_but_never_change_an_older_value():
+  a = S.Rows.empty((2,), capacity=2)
+  b = a.append([1, 2])
+  c = b.append([3, 4])
+  d = c.append([5, 6])                     # grows past the capacity: a new buffer
+  assert (a.n, b.n, c.n, d.n) == (0, 1, 2, 3) and b.buffer is c.buffer and d.buffer is not c.buffer
+  np.testing.assert_array_equal(d.view, [[1, 2], [3, 4], [5, 6]])
+  other = b.append([9, 9])                 # b appended to twice: a copy, so c still reads [3, 4]
+  np.testing.assert_array_equal(c.view, [[1, 2], [3, 4]])
+  np.testing.assert_array_equal(other.view, [[1, 2], [9, 9]])
+  frames = S.Rows.empty((), object).append(None).append(np.zeros((2, 2), np.uint8))
+  assert frames.view[0] is None and frames.view[1].shape == (2, 2)
+
+
+def _snapshot(state: S.DetectorState) -> dict:
+  out = {}
+  for f in dataclasses.fields(state):
+    v = getattr(state, f.name)
+    out[f.name] = v.view.copy() if isinstance(v, S.Rows) else v
+  return out
+
+
+def _same(a: dict, b: dict) -> bool:
+  for k in a:
+    x, y = a[k], b[k]
+    if isinstance(x, np.ndarray) and x.dtype != object:
+      if not np.array_equal(x, y):
+        return False
+    elif isinstance(x, tuple) and x and isinstance(x[0], np.ndarray):
+      if len(x) != len(y) or not all(np.array_equal(p, q) for p, q in zip(x, y)):
+        return False
+    elif isinstance(x, np.ndarray):
+      if len(x) != len(y) or any(p is not q for p, q in zip(x, y)):
+        return False
+    elif not (x is y or x == y):
+      return False
+  return True
+
+
+@pytest.mark.parametrize("mode", ["two_tier", "sequence"])
+def test_steps_are_pure_and_equal_the_detector(encoder, mode):
+  """Streaming the route through the pure steps (no index, no encoder) gives the detector's
+  lookups; each step leaves its input state unchanged; an old state can be stepped again."""
+  lows, highs = _revisited_route(encoder, 5)
+  overrides = dict(ROUTE_CFG, mode=mode, data_h_dtype="float32", threshold=-100.0, center="mean", center_frames=6)
+  det = make(encoder, **overrides)
+  params = det.params
+  state = S.empty(params, *encoder.dims)
+  states, found = [], []
+  for i in range(len(lows)):
+    before = _snapshot(state)
+    new, lk = S.add(params, state, lows[i], highs[i], t=i)
+    assert _same(before, _snapshot(state)), f"step {i} changed the state it was given"
+    states.append(state)
+    state = new
+    found.append(lk)
+  want = [det.add_features(lows[i], highs[i], t=i) for i in range(len(lows))]
+  key = lambda lks: [(lk.match, round(lk.score, 4), None if lk.detection is None else lk.detection.match)
+                     for lk in lks]
+  assert key(found) == key(want) and sum(lk.detection is not None for lk in want) >= 5
+  np.testing.assert_array_equal(state.keyframes.view, det.state.keyframes.view)
+  # Stepping an older state again gives the same lookup as the first time, and leaves the newer states alone.
+  last = _snapshot(state)
+  again, lk = S.add(params, states[40], lows[40], highs[40], t=40)
+  assert key([lk]) == key([found[40]]) and _same(last, _snapshot(state))
+
+
+def test_state_survives_the_map_arrays(encoder):
+  """mapstore.to_arrays / from_arrays: the restored state continues the stream exactly (warm-up frames,
+  sequence rows, int8 Data(H) with its scales included)."""
+  lows, highs = _revisited_route(encoder, 3)
+  det = make(encoder, **dict(ROUTE_CFG, mode="sequence", threshold=1.0, center="mean", center_frames=8))
+  params = det.params
+  state = S.empty(params, *encoder.dims)
+  for i in range(5):   # still warming up: the frames are pending
+    state, _ = S.add(params, state, lows[i], highs[i], t=i)
+  header, arrays = mapstore.to_arrays(state)
+  assert header["n_pending"] == 5
+  restored = mapstore.from_arrays(params, header, arrays, "mem", *encoder.dims)
+  a, b = state, restored
+  for i in range(5, 40):
+    a, la = S.add(params, a, lows[i], highs[i], t=i)
+    b, lb = S.add(params, b, lows[i], highs[i], t=i)
+    assert (la.match, la.score) == (lb.match, lb.score)
+  header, arrays = mapstore.to_arrays(a)
+  assert arrays["high"].dtype == np.int8 and arrays["high_scales"].shape == (a.n_keyframes,)
+  assert len(arrays["rows_sequence_lengths"]) == params.sequence
+  c = mapstore.from_arrays(params, header, arrays, "mem", *encoder.dims)
+  for i in range(40, 60):
+    a, la = S.add(params, a, lows[i], highs[i], t=i)
+    c, lc = S.add(params, c, lows[i], highs[i], t=i)
+    assert (la.match, la.score) == (lc.match, lc.score)
+
+
+def test_detector_state_is_the_state_after_every_stored_frame(encoder):
+  lows, highs = _revisited_route(encoder, 2)
+  det = LoopDetector(dict(ROUTE_CFG, center="none"), encoder)
+  det.add_features(lows[0], highs[0])
+  assert det.state.low.n == 1 and det.state.n_queries == 1
+  det.insert_features(lows[1], highs[1])
+  assert det.state.low.n == 2 and det.state.t.view.tolist() == [0, 1]
