@@ -79,6 +79,20 @@ def test_detect_on_an_image_folder_and_errors(workdir, tmp_path, capsys):
   rc = main(["detect", "--workdir", workdir, "--images", str(folder), "--json", str(tmp_path / "x.json"),
              "--no-progress"])
   assert rc == 2 and "no ground truth" in capsys.readouterr().err
+  # With ground truth and no window of its own, the folder is scored on lcd eval's queries (window 1).
+  gt = np.zeros((30, 30), bool)
+  for i in range(30):
+    gt[i, [j for j in range(i) if (i - j) % 6 == 0]] = True
+  np.save(tmp_path / "gt.npy", gt)
+  js, ev = str(tmp_path / "d.json"), str(tmp_path / "e.json")
+  spec = f"folder:{folder},gt={tmp_path / 'gt.npy'}"
+  assert main(["detect", "--workdir", workdir, "--dataset", spec, "--json", js, "--threshold", "0",
+               "--no-progress"]) == 0
+  assert "sets no exclusion window" in capsys.readouterr().err
+  assert main(["eval", "--workdir", workdir, "--dataset", spec, "--json", ev, "--timing-queries", "1"]) == 0
+  detected, evaluated = json.load(open(js))["rows"][0], json.load(open(ev))["rows"][0]
+  assert detected["exclude"] == 1 and detected["n_queries"] == evaluated["n_queries"] == 24
+  capsys.readouterr()
   rc = main(["detect", "--workdir", str(tmp_path / "nope"), "--images", str(folder), "--out", out])
   err = capsys.readouterr().err
   assert rc == 2 and "config.json" in err and len(err.strip().splitlines()) == 1

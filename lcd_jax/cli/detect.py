@@ -101,10 +101,20 @@ def _camera_options(args) -> dict:
 
 
 def _exclude(args, dataset, config) -> int:
+  """--exclude, else the dataset's window; a scored dataset that sets none gets PROTOCOL.md's
+  (1 frame), as `lcd eval` scores it, so the two report on the same queries; a stream without
+  ground truth, the config's."""
   if args.exclude is not None:
     require(args.exclude >= 1, f"--exclude {args.exclude}: the exclusion window must be >= 1 frame")
     return int(args.exclude)
-  return int(dataset.exclude) if dataset.exclude > 0 else int(config.exclude)
+  if dataset.exclude > 0:
+    return int(dataset.exclude)
+  if dataset.gt is not None:
+    w = protocol.effective_exclude(dataset)
+    print(f"lcd detect: {dataset.name} sets no exclusion window: using PROTOCOL.md's {w} frame, as lcd eval "
+          "does (pass --exclude W, or exclude=W in the spec, for another)", file=sys.stderr)
+    return w
+  return int(config.exclude)
 
 
 def _write_csv(path: str, rows) -> None:
