@@ -22,10 +22,16 @@ from __future__ import annotations
 import dataclasses
 
 import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
+from lcd_jax.api import load
 from lcd_jax.batching import batched
+from lcd_jax.data import images as image_io
 from lcd_jax.errors import LcdError, require
+from lcd_jax.models import to_model_input
 
 FILLS = ("mean", "inpaint")
 MOTION_MODELS = ("fundamental", "homography", "affine")
@@ -175,9 +181,6 @@ class SegmenterMasker:
   name = "segmenter"
 
   def __init__(self, model, dynamic_class: int = 3, dilate: int = 1):
-    import jax
-    import jax.numpy as jnp
-    from lcd_jax.models import to_model_input
     self.model = model
     self.dynamic_class, self.dilate = int(dynamic_class), int(dilate)
     self._size = tuple(int(v) for v in model.config.model.input_size)
@@ -191,7 +194,6 @@ class SegmenterMasker:
 
   def masks(self, images_NxHxW: np.ndarray, batch_size: int = 64) -> np.ndarray:
     """(N, H, W) bool masks at the images' own size."""
-    from lcd_jax.data import images as image_io
     images_NxHxW = np.asarray(images_NxHxW)
     n, h, w = images_NxHxW.shape
     x = image_io.resize(images_NxHxW, self._size)
@@ -244,7 +246,6 @@ def make_masker(spec: str | None, **motion_options):
   if spec.startswith("segmenter:"):
     workdir = spec.split(":", 1)[1]
     require(workdir != "", "--mask segmenter:DIR needs the workdir of a trained segmenter (configs/segmenter.py)")
-    from lcd_jax.api import load
     return SegmenterMasker(load(workdir))
   raise LcdError(f"--mask {spec!r}: use none, motion or segmenter:WORKDIR")
 
@@ -262,7 +263,6 @@ def apply_masking(images_NxHxW: np.ndarray, masker, fill_method: str = "mean", p
     masker.reset()
     it = images_NxHxW
     if progress:
-      from tqdm import tqdm
       it = tqdm(it, desc="mask", unit="frame")
     masks = np.stack([masker(im) for im in it])
   filled = np.stack([fill(im, m, fill_method) for im, m in zip(images_NxHxW, masks)])
