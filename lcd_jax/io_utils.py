@@ -9,6 +9,8 @@ import tempfile
 
 import numpy as np
 
+from lcd_jax.errors import LcdError, require
+
 
 def atomic_write_with(path: str, write) -> None:
   """Runs `write(tmp_path)` on a temporary file beside `path`, then renames it into place; on any
@@ -52,7 +54,6 @@ def atomic_save_npz(path: str, **arrays: np.ndarray) -> None:
 def open_npz(path: str, *, missing: str = "file not found; pass the path of an existing .npz file",
              unreadable: str = "not a readable .npz file", fix: str = "re-create or re-download it"):
   """np.load of an .npz (no pickles); a missing or unreadable file raises LcdError naming it and the fix."""
-  from lcd_jax.errors import LcdError, require
   require(os.path.isfile(path), f"{path}: {missing}")
   try:
     return np.load(path, allow_pickle=False)

@@ -35,6 +35,7 @@ import numpy as np
 
 from lcd_jax.data import world_map, world_render, world_traj
 from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
+from lcd_jax.data.images import parse_size
 from lcd_jax.data.spec_text import parse_spec
 from lcd_jax.data.world_map import World
 from lcd_jax.data.world_traj import gt_matrix, gt_pairs, pairs_to_matrix  # noqa: F401 (re-exported)
@@ -114,7 +115,6 @@ class WorldConfig:
       if key in ("split", "val_fraction", "limit", "ordered"):
         continue
       if key == "size":
-        from lcd_jax.data.images import parse_size
         size = parse_size(text)
         require(8 <= size[0] <= 2048 and 8 <= size[1] <= 4096,
                 f"{where}: size={text} out of range; use HxW with 8 <= H <= 2048 and 8 <= W <= 4096")

@@ -16,7 +16,11 @@ import time
 
 import numpy as np
 
+from lcd_jax.data import world, world_render
+from lcd_jax.data.odometry import write_planar
 from lcd_jax.data.spec_text import parse_spec
+from lcd_jax.errors import require
+from lcd_jax.io_utils import atomic_save_npz, atomic_write_json, save_figure
 
 SEASONS = ("summer", "autumn", "winter", "spring")
 LABEL_NAMES = ("sky", "floor", "wall", "dynamic")
@@ -24,10 +28,6 @@ LABEL_NAMES = ("sky", "floor", "wall", "dynamic")
 
 def draw_world(spec_text: str, out: str, *, stream: bool = False, chunk: int = 1024, speed_seconds: float = 0.0) -> dict:
   """Writes the world pictures (and optionally a streamed full render) into `out`; returns the summary."""
-  from lcd_jax.data import world, world_render
-  from lcd_jax.data.odometry import write_planar
-  from lcd_jax.errors import require
-  from lcd_jax.io_utils import atomic_save_npz, atomic_write_json
 
   spec = parse_spec(spec_text)
   require(spec.scheme == "synthetic", f"--spec {spec_text!r}: lcd world draws synthetic: specs only, "
@@ -87,7 +87,6 @@ def _frames_figure(world, seq, pairs, path):
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
-  from lcd_jax.io_utils import save_figure
 
   rng = np.random.default_rng(0)
   n = len(seq.poses)
@@ -136,7 +135,6 @@ def _gt_figure(seq, pairs, path):
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
-  from lcd_jax.io_utils import save_figure
 
   n = len(seq.poses)
   fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(13, 6.2))

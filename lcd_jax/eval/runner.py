@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from lcd_jax import geometry
+from lcd_jax import geometry, io_utils
 from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
 from lcd_jax.errors import require
 from lcd_jax.eval import baselines as baselines_lib
@@ -232,7 +232,6 @@ def write_outputs(report: EvalReport, dataset: Dataset, json_path: str) -> list[
   """Writes JSON (atomically) and, beside it, <stem>_pr.png and <stem>_similarity.png."""
   import os
 
-  from lcd_jax import io_utils
   from lcd_jax.eval import plots
   stem = os.path.splitext(json_path)[0]
   io_utils.atomic_write_json(json_path, report.summary)

@@ -7,6 +7,8 @@ import jax.numpy as jnp
 
 from lcd_jax.errors import LcdError
 from lcd_jax.models.deconvnet import DeconvNetAE
+from lcd_jax.models.segmenter import build_segmenter
+from lcd_jax.models.siamese import build_siamese
 from lcd_jax.ops.xla import max_pool_with_switches, unpool
 
 
@@ -25,10 +27,8 @@ def build(model_config):
     return DeconvNetAE(input_size=_tuple2(model_config.input_size), stages=_stages(model_config.stages),
                        lca_dim=int(model_config.lca_dim), activation=str(model_config.activation))
   if name == "siamese":
-    from lcd_jax.models.siamese import build_siamese
     return build_siamese(model_config)
   if name == "segmenter":
-    from lcd_jax.models.segmenter import build_segmenter
     return build_segmenter(model_config)
   raise LcdError(f"config.model.name={name!r} is not a model; use deconvnet_ae, siamese or segmenter")
 

@@ -7,6 +7,7 @@ import optax
 from flax.training import train_state
 
 from lcd_jax.errors import LcdError
+from lcd_jax.models.whitening import is_fitted_param
 
 TrainState = train_state.TrainState
 
@@ -37,7 +38,6 @@ def make_optimizer(config) -> optax.GradientTransformation:
   if "whiten" in config.model and str(config.model.whiten) != "none":   # only Siamese models whiten
     # Whitening maps are fitted after training (models/whitening.py), never moved by the optimiser
     # (nor by its weight decay). Only then is the optimiser wrapped: older checkpoints keep their state.
-    from lcd_jax.models.whitening import is_fitted_param
     opt = optax.multi_transform({"train": opt, "fitted": optax.set_to_zero()},
                                 lambda params: jax.tree_util.tree_map_with_path(
                                     lambda path, _: "fitted" if is_fitted_param(path) else "train", params))
