@@ -162,6 +162,7 @@ def run(args) -> int:
             f"{spec}: no ground truth, so --json has nothing to score; pass a dataset with ground truth")
     if not args.load_map:
       protocol.require_longer_than_window(spec, len(dataset.frames), int(config.exclude))
+  from lcd_jax.detector.evaluate import resume_stream
   if args.load_map:
     det = LoopDetector.load(args.load_map, model, config_overrides=_cli_overrides(args) or None)
   else:
@@ -183,7 +184,7 @@ def run(args) -> int:
     if dataset.gt is not None:
       metrics = evaluate_result(r, dataset, exclude=int(det.config.exclude))
   else:
-    rows = _resume(det, dataset, cross, progress)
+    rows = resume_stream(det, dataset, progress=progress)
     if args.json_path:
       print("lcd detect: note: metrics are skipped when resuming a map (--load-map): the ground truth of "
             "this dataset does not cover the frames already in the map", file=sys.stderr)
@@ -209,26 +210,6 @@ def run(args) -> int:
       summary.update({k: metrics[k] for k in ("r_at_1", "r_at_100p", "ap", "accuracy", "ms_per_query")})
   print(json.dumps(summary))
   return 0
-
-
-def _resume(det, dataset, cross: bool, progress: bool):
-  """Streams into a loaded map: in-sequence frames continue the map's frame ids; cross-traversal
-  data only queries (the loaded map is the database)."""
-  from tqdm import tqdm
-  rows = []
-  if cross:
-    det.masker.reset()
-    for i, frame in enumerate(tqdm(dataset.queries, desc="detect", unit="frame", disable=not progress)):
-      d = det.query(frame)
-      if d is not None:
-        rows.append((i, d.match, d.score, -1 if d.verified is None else int(d.verified)))
-    return rows
-  t0 = int(det.frame_ids[-1]) + 1
-  for i, frame in enumerate(tqdm(dataset.frames, desc="detect", unit="frame", disable=not progress)):
-    d = det.add(frame, t0 + i)
-    if d is not None:
-      rows.append((d.query, d.match, d.score, -1 if d.verified is None else int(d.verified)))
-  return rows
 
 
 def _run_sweep(args, model, dataset, config, progress) -> int:

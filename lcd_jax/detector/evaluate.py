@@ -161,6 +161,27 @@ def _online_query(detector, image, t):
   return detector.query_features(low, high, image=image, query_t=t)
 
 
+def resume_stream(detector, dataset, *, progress: bool = True) -> list[tuple]:
+  """Streams a dataset into a detector that already holds a map (`LoopDetector.load`): in-sequence
+  frames continue the map's frame ids; cross-traversal data only queries it (the map is the
+  database). Returns the reported loops as (query, match id, score, verified: 1 / 0 / -1 unknown)."""
+  rows = []
+  as_row = lambda q, d: (q, d.match, d.score, -1 if d.verified is None else int(d.verified))
+  if dataset.queries is not None:
+    detector.masker.reset()
+    for i, frame in enumerate(tqdm(dataset.queries, desc="detect", unit="frame", disable=not progress)):
+      d = detector.query(frame)
+      if d is not None:
+        rows.append(as_row(i, d))
+    return rows
+  t0 = int(detector.frame_ids[-1]) + 1
+  for i, frame in enumerate(tqdm(dataset.frames, desc="detect", unit="frame", disable=not progress)):
+    d = detector.add(frame, t0 + i)
+    if d is not None:
+      rows.append(as_row(d.query, d))
+  return rows
+
+
 def run_sequence(detector, frames, queries=None, *, gate: bool = True, **kwargs):
   """(candidates_M, scores_M) for `evaluate_candidates`.
 
