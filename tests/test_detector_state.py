@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from lcd_jax.detector import LoopDetector
+from lcd_jax.errors import LcdError
 from lcd_jax.detector import mapstore
 from lcd_jax.detector import state as S
 from tests.test_detector import ROUTE_CFG, _revisited_route, encoder, make  # noqa: F401 (fixture)
@@ -116,3 +117,65 @@ def test_detector_state_is_the_state_after_every_stored_frame(encoder):
   assert det.state.low.n == 1 and det.state.n_queries == 1
   det.insert_features(lows[1], highs[1])
   assert det.state.low.n == 2 and det.state.t.view.tolist() == [0, 1]
+
+
+def _images(n, seed=0):
+  rng = np.random.default_rng(seed)
+  base = rng.integers(0, 255, (6, 64, 96), dtype=np.uint8)
+  return [base[i % 6].copy() for i in range(n)]   # a place every 6 frames: ORB finds matches
+
+
+def test_candidates_without_a_stored_frame_are_not_verified(encoder):
+  """A frame stored without its image (features only) can still be a candidate: it is scored
+  unverified instead of crashing the check."""
+  images = _images(20)
+  det = LoopDetector(dict(ROUTE_CFG, exclude=3, center="none", threshold=-100.0), encoder)
+  for i, im in enumerate(images):
+    low, high = encoder.one(im)
+    det.add_features(low, high, t=i, image=None if i == 7 else im)
+  assert det.state.images.view[7] is None and det.state.low.n == 20
+
+
+def test_one_orb_cache_serves_several_lines_of_states(encoder):
+  """Two branches from one state store different frames at index 6; a cache shared by both gives
+  each branch the features of its own frame 6."""
+  from lcd_jax import geometry
+  images = _images(7, seed=1)
+  other = np.random.default_rng(9).integers(0, 255, (64, 96), dtype=np.uint8)
+  det = LoopDetector(dict(ROUTE_CFG, exclude=3, center="none", threshold=-100.0), encoder)
+  params = det.params
+  state = S.empty(params, *encoder.dims)
+  shared = S.OrbCache(params.geometry)
+  for i in range(6):
+    state, _ = S.add(params, state, *encoder.one(images[i]), t=i, image=images[i], orb=shared)
+  branch_b, _ = S.add(params, state, *encoder.one(images[6]), t=6, image=images[6], orb=shared)
+  branch_a, _ = S.add(params, state, *encoder.one(other), t=6, image=other, orb=shared)   # the last one kept
+  for branch, image in ((branch_b, images[6]), (branch_a, other)):
+    want = geometry.orb_features(image, params.geometry)
+    np.testing.assert_array_equal(shared.of_frame(branch, 6).descriptors, want.descriptors)
+
+
+def test_mean_during_warm_up_and_a_forced_first_frame(encoder):
+  lows, highs = _revisited_route(encoder, 4)
+  det = LoopDetector(dict(ROUTE_CFG, center="mean", center_frames=5), encoder)
+  det.add_features(lows[0], highs[0])
+  with pytest.raises(LcdError, match="warm-up frames are waiting"):
+    det.set_center(lows[0], highs[0])
+  det = LoopDetector(dict(ROUTE_CFG, center="none"), encoder)
+  det.insert_features(lows[0], highs[0], keyframe=False)   # no key frame, so no reference yet
+  det.insert_features(lows[1], highs[1])
+  det.insert_features(lows[20], highs[20])
+  assert det.state.low.n == 3 and det.state.ref is not None
+
+
+def test_a_map_loaded_with_another_data_h_is_a_one_line_error(encoder, tmp_path):
+  from lcd_jax.detector import load_map
+  lows, highs = _revisited_route(encoder, 6)
+  det = LoopDetector(dict(ROUTE_CFG, center="none", data_h="low"), encoder)
+  for i in range(8):
+    det.add_features(lows[i], highs[i])
+  path = str(tmp_path / "map.npz")
+  det.save(path)
+  with pytest.raises(LcdError, match="load it with the data_h it was built with") as e:
+    load_map(path, encoder, config_overrides={"data_h": "high"})
+  assert len(str(e.value).splitlines()) == 1 and path in str(e.value)

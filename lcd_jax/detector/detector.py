@@ -209,6 +209,8 @@ class LoopDetector:
     mu_low, mu_high = np.asarray(mu_low, np.float32).reshape(-1), np.asarray(mu_high, np.float32).reshape(-1)
     require(mu_low.shape == (d_low,) and mu_high.shape == (d_high,),
             f"set_center: expected means of sizes {d_low} and {d_high}, got {mu_low.shape} and {mu_high.shape}")
+    require(not self.state.pending, "set_center: warm-up frames are waiting for the mean already; set it "
+                                    "before the first frame (or after reset())")
     self._mu_dev = None
     self._update(det_state.with_center(self.state, mu_low, mu_high))
 

@@ -174,7 +174,8 @@ def resume_stream(detector, dataset, *, progress: bool = True) -> list[tuple]:
       if d is not None:
         rows.append(as_row(i, d))
     return rows
-  t0 = int(detector.frame_ids[-1]) + 1
+  ids = detector.frame_ids
+  t0 = int(ids[-1]) + 1 if len(ids) else 0
   for i, frame in enumerate(tqdm(dataset.frames, desc="detect", unit="frame", disable=not progress)):
     d = detector.add(frame, t0 + i)
     if d is not None:

@@ -103,6 +103,10 @@ def from_arrays(params: det_state.DetectorParams, header: dict, arrays: dict, pa
   low, t, kf, high = arrays["low"], arrays["t"], arrays["keyframes"], arrays["high"]
   require(low.shape[0] == n and t.shape == (n,) and kf.shape == (k,) and high.shape[0] == k,
           f"{path}: the map's arrays disagree with its header (corrupt file); rebuild the map")
+  d_h = d_low if params.data_h == "low" else d_high
+  require(low.ndim == 2 and low.shape[1] == d_low and high.ndim == 2 and high.shape[1] == d_h,
+          f"{path}: the map holds Data(L) / Data(H) rows of widths {low.shape[1:]} / {high.shape[1:]}, not "
+          f"{d_low} / {d_h} (data_h={params.data_h}); load it with the data_h it was built with")
   scales = arrays.get("high_scales")
   require(high.dtype != np.int8 or (scales is not None and scales.shape == (len(high),)),
           f"{path}: the map's int8 Data(H) has no per-row scales (corrupt file); rebuild the map")

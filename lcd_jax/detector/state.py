@@ -34,7 +34,7 @@ MODES = ("sequence", "two_tier", "single")
 
 # ----------------------------------------------------------------------------- growable rows
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)   # compared by identity: arrays have no truth value
 class Rows:
   """The first `n` rows of a shared buffer (see the module docstring)."""
   buffer: np.ndarray
@@ -56,7 +56,8 @@ class Rows:
     need = self.n + len(rows)
     buf, end = self.buffer, self.end
     if end[0] != self.n or need > len(buf):   # a second append to this state, or a full buffer
-      buf = _blank((max(need, 2 * len(buf), 1),) + buf.shape[1:], buf.dtype)
+      cap = len(buf) if need <= len(buf) else max(need, 2 * len(buf), 1)
+      buf = _blank((cap,) + buf.shape[1:], buf.dtype)
       buf[:self.n] = self.buffer[:self.n]
       end = [self.n]
     if buf.dtype == object:   # frames, or None where none was kept
@@ -118,7 +119,7 @@ class DetectorParams:
                sequence_params=sequence.SequenceParams(length=int(c.sequence)))
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class Pending:
   """A warm-up frame, held (raw features) until the centring mean is known."""
   low: np.ndarray
@@ -128,7 +129,7 @@ class Pending:
   keyframe: bool | None
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class DetectorState:
   """Everything the detector remembers. Frame index = position in `low` / `t` / `images`."""
   low: Rows                  # (N, D) Data(L): every frame's descriptor, centred as compared
@@ -237,7 +238,7 @@ def _is_keyframe(params: DetectorParams, state: DetectorState, low, high) -> tup
   desc = low if params.keyframe_feature == "low" else high
   if state.low.n == 0:
     return True, dataclasses.replace(state, ref_pending=True)
-  if state.ref_pending:
+  if state.ref_pending or state.ref is None:   # None: the first frames were forced non-key frames
     return False, dataclasses.replace(state, ref=desc.copy(), ref_pending=False)
   if float(desc @ state.ref) < params.beta:
     return True, dataclasses.replace(state, ref_pending=True)
@@ -263,22 +264,24 @@ def _insert_centred(params, state, low, high, t: int, image, keyframe) -> Detect
 # ----------------------------------------------------------------------------- lookup
 
 class OrbCache:
-  """ORB features of stored frames, computed on first use (a memo over `state.images`: it never
-  changes a result, so the steps stay pure)."""
+  """ORB features of frames, computed on first use: a memo keyed by frame index and checked against
+  the frame itself, so one cache may serve several lines of states without changing a result."""
 
   def __init__(self, params: geometry.GeometricParams):
     self.params = params
-    self._features: dict[int, geometry.Features] = {}
+    self._features: dict[int, tuple[np.ndarray, geometry.Features]] = {}
 
   def of_frame(self, state: DetectorState, j: int) -> geometry.Features:
-    if j not in self._features:
-      self._features[j] = geometry.orb_features(state.images.view[j], self.params)
-    return self._features[j]
+    image = state.images.view[j]
+    kept = self._features.get(j)
+    if kept is None or kept[0] is not image:
+      kept = self._features[j] = (image, geometry.orb_features(image, self.params))
+    return kept[1]
 
   def of_image(self, image, keep_as: int | None = None) -> geometry.Features:
     f = geometry.orb_features(image, self.params)
-    if keep_as is not None:
-      self._features[keep_as] = f
+    if keep_as is not None:   # this frame's index once stored: found again if the same array is stored there
+      self._features[keep_as] = (image, f)
     return f
 
 
@@ -413,7 +416,7 @@ def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, i
       s, ok = float(seq[j]), None
       if s + params.verify_weight <= score:
         break   # sorted by s: neither this candidate nor a later one can beat the best, verified or not
-      if check and s + params.verify_weight >= params.threshold:
+      if check and s + params.verify_weight >= params.threshold and state.images.view[j] is not None:
         if query_features is None:   # kept for when this frame is a later query's candidate
           query_features = orb.of_image(image, keep_as=own)
         inliers = geometry.verify_features(query_features, orb.of_frame(state, j), params.geometry)
