@@ -46,7 +46,6 @@ def parse_spec(text: str) -> Spec:
   return Spec(scheme, path, options, text)
 
 
-
 def decode_size(spec: Spec) -> tuple[int, int] | None:
   """The size loaders may resize to while decoding: none with calib= / warp=, which need the raw frames."""
   if "size" not in spec.options or any(k in spec.options for k in CAMERA_OPTIONS):

@@ -36,7 +36,7 @@ import numpy as np
 from lcd_jax.data import world_map, world_render, world_traj
 from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
 from lcd_jax.data.images import parse_size
-from lcd_jax.data.spec_text import parse_spec
+from lcd_jax.data.spec_text import CAMERA_OPTIONS, COMMON_OPTIONS, parse_spec
 from lcd_jax.data.world_map import World
 from lcd_jax.data.world_traj import gt_matrix, gt_pairs, pairs_to_matrix  # noqa: F401 (re-exported)
 from lcd_jax.errors import LcdError, require
@@ -112,7 +112,8 @@ class WorldConfig:
     """Validates string options (as in a spec) into a config; bad input raises LcdError."""
     values = {}
     for key, text in options.items():
-      if key in ("split", "val_fraction", "limit", "ordered"):
+      # Applied by data.specs to every scheme; size and exclude are also world knobs, camera options are refused.
+      if key in COMMON_OPTIONS and key not in ("size", "exclude") + CAMERA_OPTIONS:
         continue
       if key == "size":
         size = parse_size(text)

@@ -179,7 +179,8 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
     protocol.require_longer_than_window(dataset.name, int(dataset.n_frames), protocol.effective_exclude(dataset, exclude))
   rows, metrics, previews = [], {}, {}
   n_q = len(baselines_lib.query_images(dataset))
-  if stages.seq > 1 and not dataset.ordered:
+  sequence_skipped = stages.seq > 1 and not dataset.ordered
+  if sequence_skipped:
     print(f"eval: {dataset.name}: {sequence.UNORDERED}", file=sys.stderr)
   for name, m in methods.items():
     method = as_method(name, m)
@@ -209,7 +210,7 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
     del S
   summary = {"dataset": dataset.name, "protocol": dataset.protocol, "n_frames": int(dataset.n_frames),
              "rows": rows}
-  if stages.seq > 1 and not dataset.ordered:
+  if sequence_skipped:
     summary["sequence_skipped"] = sequence.UNORDERED
   if any(r["n_queries"] == 0 for r in rows):
     print(f"eval: warning: {dataset.name} has no query with a ground-truth match: recall-based "
