@@ -29,9 +29,10 @@ def manager(workdir: str, max_to_keep: int = 2) -> ocp.CheckpointManager:
 
 
 @contextlib.contextmanager
-def _ctrl_c_deferred():
+def ctrl_c_deferred():
   """Ctrl-C during the block is raised when it ends: an interrupted orbax save leaves a temporary
-  directory that a second save of the same step cannot remove."""
+  directory that a second save of the same step cannot remove, and a training step must not be
+  taken without being counted (its checkpoint would be labelled one step short)."""
   if threading.current_thread() is not threading.main_thread():
     yield
     return
@@ -47,7 +48,7 @@ def _ctrl_c_deferred():
 
 def save(mngr: ocp.CheckpointManager, step: int, state) -> None:
   """Saves `step` and waits for it; a Ctrl-C meanwhile is raised once the save is complete."""
-  with _ctrl_c_deferred():
+  with ctrl_c_deferred():
     mngr.save(int(step), args=ocp.args.StandardSave(state), force=True)
     mngr.wait_until_finished()
 

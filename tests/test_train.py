@@ -93,6 +93,37 @@ def test_interrupted_run_resumes_to_identical_parameters(tiny_npz, tmp_path):
   assert steps == [2, 3, 4, 6]  # the stop at 3 logs once; nothing duplicated after resume
 
 
+def test_ctrl_c_inside_a_step_checkpoints_that_step_and_resumes_exactly(tiny_npz, tmp_path, monkeypatch):
+  import signal
+  import threading
+  if threading.current_thread() is not threading.main_thread():
+    pytest.skip("signal handlers need the main thread")
+  config = tiny_ae_config(tiny_npz, checkpoint_every=10)
+  full = loop.train_and_evaluate(config, str(tmp_path / "full"), progress=False)
+  make_step, calls = loop.make_step, []
+
+  def interrupted_make_step(*args):
+    step_fn = make_step(*args)
+
+    def step(state, batch, rng):
+      out = step_fn(state, batch, rng)
+      calls.append(1)
+      if len(calls) == 3:
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C lands after the step ran, before the loop counts it
+        time.sleep(0.05)
+      return out
+    return step
+
+  monkeypatch.setattr(loop, "make_step", interrupted_make_step)
+  split_dir = str(tmp_path / "split")
+  with pytest.raises(KeyboardInterrupt):
+    loop.train_and_evaluate(config, split_dir, progress=False)
+  assert lcd_jax.checkpoint.latest_step(split_dir) == 3
+  monkeypatch.setattr(loop, "make_step", make_step)
+  resumed = loop.train_and_evaluate(config, split_dir, progress=False)
+  chex.assert_trees_all_equal(resumed.params, full.params)
+
+
 def test_loop_keeps_at_most_two_steps_in_flight(tiny_npz, tmp_path, monkeypatch):
   # Steps slowed by a sleeping host callback pile up in the dispatch queue unless the loop waits for them.
   slow = jax.jit(lambda x: jax.pure_callback(lambda v: (time.sleep(0.05), v)[1],

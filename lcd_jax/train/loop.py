@@ -171,9 +171,10 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
           # Two steps in flight at most: batches are still prepared during compute, and the bar
           # follows the finished steps.
           jax.block_until_ready(in_flight.popleft())
-        state, metrics = step_fn(state, batch, step_rng)
-        in_flight.append(metrics)
-        step += 1
+        with checkpoint.ctrl_c_deferred():  # a step taken is a step counted
+          state, metrics = step_fn(state, batch, step_rng)
+          in_flight.append(metrics)
+          step += 1
         images_since += int(config.batch_size)
         bar.update(1)
         if step % int(config.log_every) == 0 or step == end:
@@ -200,10 +201,8 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
         if checkpointing:
           checkpoint.save(mngr, step, state)
     except KeyboardInterrupt:
-      leaves = jax.tree.leaves(state)
       # Not when the interrupt came during this step's own save (it completes first, then raises).
-      if (step > start and mngr.latest_step() != step
-          and not any(getattr(x, "is_deleted", lambda: False)() for x in leaves)):
+      if step > start and mngr.latest_step() != step:
         write_logs(log, wait=True)
         checkpoint.save(mngr, step, state)
       raise
