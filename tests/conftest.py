@@ -1,9 +1,16 @@
 """Shared fixtures. JAX flags are never set at import time of the package; tests
-that need several devices run in a subprocess with XLA_FLAGS."""
+that need several devices run in a subprocess with XLA_FLAGS.
+
+The tests compile without LLVM's expensive optimisation passes: they run small programs a few
+times, so compiling dominates (15% less time), and every check holds either way
+(`LCD_TEST_XLA_OPTIMISE=1` compiles as users' runs do)."""
 
 from __future__ import annotations
 
 import os
+
+if os.environ.get("LCD_TEST_XLA_OPTIMISE") != "1":  # before JAX starts; subprocesses inherit it
+  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_llvm_disable_expensive_passes=true").strip()
 
 import numpy as np
 import pytest
@@ -12,6 +19,17 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHARED = os.environ.get("LCD_SHARED", os.path.join(REPO, "..", "shared"))
 NORDLAND_A = os.path.join(SHARED, "datasets", "nordland64", "nordland64_A.npz")
 GROUNDTRUTH = os.path.join(SHARED, "datasets", "groundtruth")
+
+
+# The longest files (about 40-75 s each on 2 cores) start first, so that the two xdist workers
+# (`--dist loadfile` hands out whole files in collection order) finish at about the same time.
+_LONGEST_FIRST = ("test_sharding.py", "test_cpu_kernels.py", "test_siamese.py", "test_interrupt.py",
+                  "test_slam.py", "test_train.py")
+
+
+def pytest_collection_modifyitems(config, items):
+  rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+  items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
 
 
 def need_shared(path: str) -> str:

@@ -36,8 +36,8 @@ def _params(module, seed=0, size=SIZE):
 
   def fill(a):
     fan_in = int(np.prod(a.shape[:-1])) if len(a.shape) > 1 else 1
-    return jnp.asarray(rng.standard_normal(a.shape).astype(np.float32) / np.sqrt(max(fan_in, 1) / 2.0)
-                       + (0.05 if len(a.shape) == 1 else 0.0))
+    return (rng.standard_normal(a.shape).astype(np.float32) / np.float32(np.sqrt(max(fan_in, 1) / 2.0))
+            + np.float32(0.05 if len(a.shape) == 1 else 0.0))
   return jax.tree.map(fill, shapes)
 
 
@@ -80,8 +80,8 @@ def _assert_grads_close(gp, gf):
     b = gf
     for k in path:
       b = b[k.key]
-    scale = float(jnp.abs(a).max()) + 1e-12
-    assert float(jnp.abs(a - b).max()) <= 1e-4 * scale, f"gradient of {jax.tree_util.keystr(path)} differs"
+    a, b = np.asarray(a), np.asarray(b)   # numpy: an eager jnp op compiles a program per leaf shape
+    assert np.abs(a - b).max() <= 1e-4 * (np.abs(a).max() + 1e-12), f"gradient of {jax.tree_util.keystr(path)} differs"
 
 
 def test_same_parameter_tree_and_initialisers():
@@ -104,7 +104,7 @@ def _loss_and_maps(module):
   def fn(params, x):
     recon, inter = module.apply({"params": params}, x)
     return jnp.mean((recon - x) ** 2), (recon, inter)
-  return jax.jit(jax.value_and_grad(fn, has_aux=True))
+  return jax.jit(jax.value_and_grad(fn, has_aux=True), compiler_options={"xla_backend_optimization_level": 0})
 
 
 def test_same_outputs_and_gradients():

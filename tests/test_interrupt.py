@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import jax
@@ -25,7 +27,7 @@ WORLD = "synthetic:frames=240,blocks=2,loops=1,speed=0.5,size=96x96,exclude=20"
 OVERRIDES = {
     "data": WORLD, "model.input_size": "(96, 96)", "model.stages": "((2,), (4,))", "model.lca_dim": "4",
     "model.head": "embedding", "model.embed_dim": "8", "loss": "triplet", "margin": "0.3", "batch_size": "8",
-    "num_steps": "40", "log_every": "2", "checkpoint_every": "10", "warmup_steps": "2",
+    "num_steps": "60", "log_every": "2", "checkpoint_every": "10", "warmup_steps": "2",
     "augment.brightness": "0.3", "augment.contrast": "0.3", "augment.shift": "2", "augment.gamma": "0.3",
     "augment.blur": "0.5", "eval.max_pairs": "64",
 }
@@ -50,34 +52,49 @@ def _logged_steps(workdir: str) -> list[int]:
     return [json.loads(line)["step"] for line in f if line.strip()]
 
 
+class _Progress:
+  """The child's stderr, read live by a thread: the steps its progress bar has shown, and the text."""
+
+  def __init__(self, proc):
+    self.steps, self.text = [], ""
+    self.reader = threading.Thread(target=self._read, args=(proc.stderr,), daemon=True)
+    self.reader.start()
+
+  def _read(self, stream) -> None:
+    for chunk in iter(lambda: stream.read(64), ""):
+      self.text += chunk
+      self.steps += [int(m) for m in re.findall(r"(\d+)/%s " % OVERRIDES["num_steps"], chunk)]
+
+
 def test_sigint_then_resume_is_bit_equal_to_an_uninterrupted_run(tmp_path):
   from lcd_jax import ops
   assert ops.backend("auto", ((2,), (4,)), (96, 96)) is ops.cpu
   full, split = str(tmp_path / "full"), str(tmp_path / "split")
   env = _cache_env(tmp_path)
   subprocess.run(_train_command(full), cwd=REPO, env=env, check=True, capture_output=True, timeout=300)
-  proc = subprocess.Popen(_train_command(split), cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+  proc = subprocess.Popen(_train_command(split), cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                           text=True)
+  # The bar, not metrics.jsonl (written lazily), says where the run is: Ctrl-C at step 5 or soon after.
+  progress = _Progress(proc)
   deadline = time.time() + 240
-  while time.time() < deadline and not any(s >= 14 for s in _logged_steps(split)) and proc.poll() is None:
-    time.sleep(0.05)
-  assert proc.poll() is None, "the run finished before it could be interrupted"
+  while time.time() < deadline and not any(s >= 5 for s in progress.steps) and proc.poll() is None:
+    time.sleep(0.01)
   proc.send_signal(signal.SIGINT)
-  _, err = proc.communicate(timeout=120)
-  assert proc.returncode == 130 and "interrupted" in err, err[-2000:]
+  proc.wait(timeout=120)
+  progress.reader.join(timeout=10)  # stderr closes when the child exits
+  assert proc.returncode == 130 and "interrupted" in progress.text, progress.text[-2000:]
   stopped = checkpoint.latest_step(split)
-  assert 10 <= stopped < 40     # Ctrl-C checkpoints the step it reached (or the run keeps its last one)
+  assert 5 <= stopped < 60     # Ctrl-C checkpoints the step it reached
   subprocess.run(_train_command(split), cwd=REPO, env=env, check=True, capture_output=True, timeout=300)
-  assert checkpoint.latest_step(split) == 40
+  assert checkpoint.latest_step(split) == 60
   a, b = lcd_jax.load(full).variables, lcd_jax.load(split).variables
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-  steps = _logged_steps(split)
-  assert steps == sorted(set(steps)) and steps[-1] == 40     # no line lost or repeated across the interrupt
+  logged = _logged_steps(split)
+  assert logged == sorted(set(logged)) and logged[-1] == 60     # no line lost or repeated across the interrupt
 
 
 def test_ctrl_c_during_a_checkpoint_save_is_raised_after_it(tmp_path, monkeypatch):
-  import threading
   import jax.numpy as jnp
   if threading.current_thread() is not threading.main_thread():
     import pytest

@@ -24,15 +24,15 @@ SEED_002_TABLE = [
 def default_model():
   config = load_config(f"{REPO}/configs/deconvnet_ae.py")
   module = models.build(config.model)
-  x = jnp.zeros((1, 96, 336, 1))
-  variables = module.init(jax.random.key(0), x)
-  return module, variables
+  variables = {"params": models.init_params(module, config.model, jax.random.key(0))}
+  # One compiled forward per method: op-by-op (eager) forwards cost seconds each on the CPU.
+  return jax.jit(module.apply, static_argnames="method"), variables
 
 
 def test_every_intermediate_matches_seed_table(default_model):
-  module, variables = default_model
+  apply, variables = default_model
   x = jax.random.uniform(jax.random.key(1), (1, 96, 336, 1))
-  recon, inter = module.apply(variables, x)
+  recon, inter = apply(variables, x)
   for name, chw in SEED_002_TABLE:
     shape = inter[name].shape[1:]
     as_chw = (shape[2], shape[0], shape[1]) if len(shape) == 3 else shape  # NHWC -> CHW; code is (C, K)
@@ -52,9 +52,9 @@ def test_lca_is_a_per_channel_dense_map(default_model):
 
 
 def test_decoder_unpools_to_encoder_switch_positions(default_model):
-  module, variables = default_model
+  apply, variables = default_model
   x = jax.random.uniform(jax.random.key(2), (1, 96, 336, 1))
-  _, inter = module.apply(variables, x)
+  _, inter = apply(variables, x)
   # unpool1 may be nonzero only where pool-3's switches point.
   from lcd_jax.ops.xla import unpool
   allowed = np.asarray(unpool(jnp.ones_like(inter["lca_dec"]), inter["switches"][2])) > 0
@@ -62,22 +62,22 @@ def test_decoder_unpools_to_encoder_switch_positions(default_model):
 
 
 def test_descriptors_are_unit_norm_and_compare_is_cosine(default_model):
-  module, variables = default_model
+  apply, variables = default_model
   x = jax.random.uniform(jax.random.key(3), (3, 96, 336, 1))
-  z = module.apply(variables, x, method="describe")
+  z = apply(variables, x, method="describe")
   assert z.shape == (3, 200)
   np.testing.assert_allclose(np.linalg.norm(z, axis=1), 1.0, rtol=1e-5)
-  feats = module.apply(variables, x, method="features")
+  feats = apply(variables, x, method="features")
   assert feats["high"].shape == (3, 12 * 42 * 5)
-  s = module.apply(variables, z, z, method="compare")
+  s = apply(variables, z, z, method="compare")
   np.testing.assert_allclose(np.diag(s), 1.0, rtol=1e-5)
 
 
 def test_config_sizes_serve_nordland_frames():
   config = load_config(f"{REPO}/configs/deconvnet_ae.py", {"model.input_size": (32, 64), "model.lca_dim": 16})
   module = models.build(config.model)
-  variables = module.init(jax.random.key(0), jnp.zeros((1, 32, 64, 1)))
-  recon, inter = module.apply(variables, jnp.zeros((2, 32, 64, 1)))
+  variables = {"params": models.init_params(module, config.model, jax.random.key(0))}
+  recon, inter = jax.jit(module.apply)(variables, jnp.zeros((2, 32, 64, 1)))
   assert recon.shape == (2, 32, 64, 1) and inter["code"].shape == (2, 5, 16)
 
 

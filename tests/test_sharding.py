@@ -22,7 +22,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _run(code: str, devices: int = 4, extra_env: dict | None = None, timeout: int = 240) -> dict:
   env = dict(os.environ)
-  env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+  env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
   env.update(extra_env or {})
   proc = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], cwd=REPO, env=env, capture_output=True,
                         text=True, timeout=timeout)
@@ -224,7 +224,7 @@ def test_checkpoint_of_a_4_device_run_resumes_on_1_device(tiny_npz, tmp_path):
   if jax.device_count() != 1:
     pytest.skip("needs a 1-device test process")
   workdir = str(tmp_path / "split")
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+  env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4")
   proc = subprocess.run([sys.executable, "-c", FOUR_DEVICE_RUN, tiny_npz, workdir, "3"], cwd=REPO, env=env,
                         capture_output=True, text=True, timeout=240)
   assert proc.returncode == 0, proc.stderr[-4000:]

@@ -182,10 +182,10 @@ def test_encode_is_pure_and_traced_once(tiny_npz, tmp_path):
   z2 = enc(model.module, model.variables, x[::-1].copy())
   np.testing.assert_allclose(np.asarray(z2)[::-1], z1, rtol=1e-5, atol=1e-6)
   # Composes with vmap and grad in the caller's code.
-  zv = jax.vmap(lambda im: lcd_jax.encode(model.module, model.variables, im[None])[0])(jnp.asarray(x))
+  zv = jax.jit(jax.vmap(lambda im: lcd_jax.encode(model.module, model.variables, im[None])[0]))(jnp.asarray(x))
   np.testing.assert_allclose(zv, z1, rtol=1e-4, atol=1e-5)
-  g = jax.grad(lambda im: lcd_jax.compare(model.module, model.variables,
-                                          lcd_jax.encode(model.module, model.variables, im), z1[:1]).sum())(
+  g = jax.jit(jax.grad(lambda im: lcd_jax.compare(model.module, model.variables,
+                                          lcd_jax.encode(model.module, model.variables, im), z1[:1]).sum()))(
       jnp.asarray(x[:1], jnp.float32) / 255.0)
   assert g.shape == (1, 32, 64) and np.isfinite(np.asarray(g)).all()
   # The numpy convenience gives the same descriptors, batched with padding.

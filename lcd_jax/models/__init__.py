@@ -46,9 +46,19 @@ def to_model_input(images_BxHxW: jax.Array) -> jax.Array:
   return x.astype(jnp.float32)
 
 
+def _run_once_options() -> dict:
+  """jit options for code run once (initialisation): XLA:CPU's optimiser spends ~40 s on the
+  initialisers' random-number kernels; unoptimised they compile in ~3 s (eager, ~9 s)."""
+  return {"compiler_options": {"xla_backend_optimization_level": 0}} if jax.default_backend() == "cpu" else {}
+
+
 def init_params(module, model_config, rng: jax.Array) -> dict:
   """Fresh parameters of a module built by `build(model_config)` (under `jax.eval_shape`: their shapes)."""
   h, w = _tuple2(model_config.input_size)
   if model_config.name == "siamese":   # both branches and the head: a pair of images
-    return module.init(rng, jnp.zeros((2, h, w, 1), jnp.float32), method="initialize")["params"]
-  return module.init(rng, jnp.zeros((1, h, w, 1), jnp.float32))["params"]
+    init = lambda r: module.init(r, jnp.zeros((2, h, w, 1), jnp.float32), method="initialize")["params"]
+  else:
+    init = lambda r: module.init(r, jnp.zeros((1, h, w, 1), jnp.float32))["params"]
+  if isinstance(rng, jax.core.Tracer):  # traced (jax.eval_shape, or inside the caller's jit)
+    return init(rng)
+  return jax.jit(init, **_run_once_options())(rng)

@@ -51,17 +51,8 @@ def make_step(task, module, config, mesh):
   return jit_train_step(loss)
 
 
-def run_once_options() -> dict:
-  """jit options for code run once (initialisation): XLA:CPU's optimiser spends
-  ~40 s on the initialisers' random-number kernels; unoptimised they compile in ~3 s."""
-  return {"compiler_options": {"xla_backend_optimization_level": 0}} if jax.default_backend() == "cpu" else {}
-
-
 def create_state(task, module, config, rng) -> TrainState:
-  if isinstance(rng, jax.core.Tracer):  # under jax.eval_shape (restoring): shapes only, nothing compiles
-    params = task.init_params(module, rng, config)
-  else:  # one cheap unoptimised compile
-    params = jax.jit(lambda r: task.init_params(module, r, config), **run_once_options())(rng)
+  params = task.init_params(module, rng, config)  # under jax.eval_shape (restoring): shapes only
   return TrainState.create(apply_fn=module.apply, params=params, tx=make_optimizer(config))
 
 
