@@ -40,7 +40,9 @@ from lcd_jax.train.state import TrainState, make_optimizer
 from lcd_jax.train.step import jit_train_step
 
 assert jax.device_count() == 4, jax.devices()
-config = load_config("configs/deconvnet_ae.py", {"model.input_size": (16, 40), "model.lca_dim": 6, "batch_size": 8})
+# Two narrow stages: the subject is the partitioning, and every extra layer is compile time.
+config = load_config("configs/deconvnet_ae.py", {"model.input_size": (16, 40), "model.stages": ((2,), (3, 4)),
+                                                 "model.lca_dim": 6, "batch_size": 8})
 task = tasks.get(config.task)
 rng = np.random.default_rng(0)   # numpy weights: a jitted threefry init takes ~20 s here
 images = rng.integers(0, 256, (64, 16, 40), dtype=np.uint8)
@@ -182,7 +184,7 @@ from lcd_jax.models.deconvnet import DeconvNetAE
 assert jax.device_count() == 4, jax.devices()
 out = {}
 for impl in ("xla", "cpu"):
-  module = DeconvNetAE(input_size=(16, 40), lca_dim=6, backend=impl, tile=1)
+  module = DeconvNetAE(input_size=(16, 40), stages=((2,), (3, 4)), lca_dim=6, backend=impl, tile=1)
   shapes = jax.eval_shape(module.init, jax.random.key(0), jnp.zeros((1, 16, 40, 1)))
   rng = np.random.default_rng(0)
   variables = jax.tree.map(lambda a: rng.standard_normal(a.shape).astype(np.float32) * 0.3, shapes)
@@ -208,7 +210,7 @@ import jax
 from lcd_jax.train import loop
 from tests.conftest import tiny_ae_config
 assert jax.device_count() == 4
-config = tiny_ae_config(sys.argv[1])
+config = tiny_ae_config(sys.argv[1], **{"model.stages": ((2,), (3, 4))})
 res = loop.train_and_evaluate(config, sys.argv[2], stop_at_step=int(sys.argv[3]), progress=False)
 print(json.dumps({"step": res.summary["step"]}))
 """
@@ -229,7 +231,7 @@ def test_checkpoint_of_a_4_device_run_resumes_on_1_device(tiny_npz, tmp_path):
                         capture_output=True, text=True, timeout=240)
   assert proc.returncode == 0, proc.stderr[-4000:]
   assert json.loads(proc.stdout.strip().splitlines()[-1])["step"] == 3
-  config = tiny_ae_config(tiny_npz)
+  config = tiny_ae_config(tiny_npz, **{"model.stages": ((2,), (3, 4))})
   resumed = loop.train_and_evaluate(config, workdir, progress=False)
   full = loop.train_and_evaluate(config, str(tmp_path / "full"), progress=False)
   assert resumed.summary["step"] == 6

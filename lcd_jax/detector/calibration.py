@@ -21,6 +21,7 @@ from lcd_jax import geometry
 from lcd_jax.data import mixture
 from lcd_jax.data.dataset import IN_SEQUENCE
 from lcd_jax.detector.detector import LoopDetector
+from lcd_jax.detector.encoder import FeatureEncoder
 from lcd_jax.detector.evaluate import calibration_frames, process_sequence
 from lcd_jax.errors import LcdError, require
 from lcd_jax.eval.protocol import true_positive_mask
@@ -42,9 +43,11 @@ def _kind(config, image_size) -> str:
   return "verified" if config.geometric.enabled and usable else "unverified"
 
 
-def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool = True) -> dict:
+def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool = True,
+                  encoder: FeatureEncoder | None = None) -> dict:
   """{"thresholds": {kind: T}, "quantile", "n_false": {kind: n}, "data", "settings"} from the
-  model's validation splits (a kind without data is absent)."""
+  model's validation splits (a kind without data is absent). encoder: the model's, if one is
+  compiled already."""
   require(0.0 < quantile < 1.0, f"calibration quantile {quantile}: use a value in (0, 1)")
   parts = [ds for ds in mixture.load_parts(model.config.data, split="val") if ds.gt is not None and ds.gt.any()]
   require(len(parts) > 0, f"{model.config.data}: the model's training data has no validation split with loops "
@@ -53,6 +56,8 @@ def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool =
   cfg.threshold = -1e9   # every candidate verified: the scores as they would be just above the threshold
   false_scores, names = {"verified": [], "unverified": []}, []
   centre = calibration_frames(model, "train") if cfg.center == "mean" else None
+  encoder = encoder or FeatureEncoder(model)   # one compiled encoder and one centring mean for every part
+  mean = None
   for ds in parts:
     if ds.protocol == IN_SEQUENCE:
       cfg.exclude = int(ds.exclude) if ds.exclude > 0 else int(cfg.exclude)
@@ -61,9 +66,12 @@ def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool =
     else:
       n = min(len(ds.queries), MAX_QUERIES)
       frames, queries, gt = ds.frames, ds.queries[:n], ds.gt[:n]
-    det = LoopDetector(cfg, model)
-    if centre is not None:
+    det = LoopDetector(cfg, encoder)
+    if mean is not None:
+      det.set_center(*mean)
+    elif centre is not None:
       det.calibrate(centre)
+      mean = det.center
     r = process_sequence(det, frames, queries, progress=progress)
     tol = ds.tolerance if ds.protocol == IN_SEQUENCE else 0
     declared = r.raw_candidates >= 0
@@ -76,7 +84,8 @@ def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool =
           "n_false": {k: int(len(v)) for k, v in pools.items()}, "data": names, "settings": _settings(config)}
 
 
-def threshold_for(workdir: str, model, config, image_size, *, progress: bool = True) -> tuple[float, str]:
+def threshold_for(workdir: str, model, config, image_size, *, progress: bool = True,
+                  encoder: FeatureEncoder | None = None) -> tuple[float, str]:
   """(threshold for frames of `image_size`, where it came from): `<workdir>/detector_calibration.json`
   when it holds for `config`'s settings, else fitted now and written there (atomically)."""
   path = os.path.join(workdir, FILE)
@@ -89,7 +98,7 @@ def threshold_for(workdir: str, model, config, image_size, *, progress: bool = T
   if saved is None:
     print(f"detector: calibrating the threshold on {model.config.data} (validation splits) -> {path}",
           file=sys.stderr)
-    saved = fit_threshold(model, config, progress=progress)
+    saved = fit_threshold(model, config, progress=progress, encoder=encoder)
     atomic_write_json(path, saved)
   kind = _kind(config, image_size)
   if kind in saved["thresholds"]:
@@ -105,17 +114,19 @@ def make_detector(model, config, *, workdir: str | None = None, threshold: float
   Returns (detector, threshold source)."""
   config = config.copy_and_resolve_references()
   source = "config"
+  encoder = FeatureEncoder(model)   # compiled once, for the calibration and the detector
   if config.mode == "sequence":
     if threshold is not None:
       config.threshold, source = float(threshold), "given"
     elif workdir is not None:
       require(image_size is not None, "make_detector: pass image_size=(H, W) of the frames to pick the threshold")
       try:
-        config.threshold, source = threshold_for(workdir, model, config, image_size, progress=progress)
+        config.threshold, source = threshold_for(workdir, model, config, image_size, progress=progress,
+                                                 encoder=encoder)
       except LcdError as e:   # no held-out data with loops: the config's threshold, and why
         source = f"config ({e})"
         print(f"detector: threshold {float(config.threshold)} from the config: {e}", file=sys.stderr)
-  det = LoopDetector(config, model)
+  det = LoopDetector(config, encoder)
   if det.config.center == "mean":
     frames = calibration_frames(model, centre_frames)
     if frames is not None:
