@@ -124,6 +124,23 @@ class FeatureCache:
     return self._cache[i]
 
 
+class Verifier:
+  """Checks (query i, database frame j) pairs, each once: the ORB features of both frame arrays and
+  the inliers of every pair checked, kept so that several rankings of one dataset share them."""
+
+  def __init__(self, query_frames: np.ndarray, db_frames: np.ndarray, params: GeometricParams = GeometricParams()):
+    self.params = params
+    self.queries = FeatureCache(query_frames, params)
+    self.db = self.queries if query_frames is db_frames else FeatureCache(db_frames, params)
+    self._inliers: dict[tuple[int, int], int] = {}
+
+  def inliers(self, i: int, j: int) -> int:
+    key = (int(i), int(j))
+    if key not in self._inliers:
+      self._inliers[key] = verify_features(self.queries[key[0]], self.db[key[1]], self.params).inliers
+    return self._inliers[key]
+
+
 def inlier_score(inliers: int, params: GeometricParams = GeometricParams()) -> float:
   """Inliers as a confidence in [0, 1): 0 at none, 0.5 at min_inliers (saturating)."""
   return float(inliers) / (float(inliers) + float(params.min_inliers))
@@ -131,14 +148,15 @@ def inlier_score(inliers: int, params: GeometricParams = GeometricParams()) -> f
 
 def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *, k: int = 5,
            weight: float = 2.0, params: GeometricParams = GeometricParams(), progress: bool = False,
-           workers: int | None = None):
+           workers: int | None = None, verifier: Verifier | None = None):
   """Each query's top-k candidates of S (-inf = not allowed) re-scored by geometry.
 
   score = S[q, j] + weight * inlier_score(inliers(q, j)); the best of the k is the
   query's candidate. S should be on a per-query standardised scale (`eval.sequence`),
   so that `weight` means the same for every descriptor. OpenCV releases the GIL, so the
-  queries are checked on `workers` threads (default: one per core). Returns (candidates_M
-  with -1 for none, scores_M, inliers_M of the chosen candidate).
+  queries are checked on `workers` threads (default: one per core). verifier: the features and
+  checked pairs of another ranking of the same frames, and its params (None: a new one).
+  Returns (candidates_M with -1 for none, scores_M, inliers_M of the chosen candidate).
   """
   S_MxN = np.asarray(S_MxN)
   m = len(S_MxN)
@@ -146,9 +164,7 @@ def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *
   k = min(int(k), S_MxN.shape[1])
   top = np.argpartition(-S_MxN, k - 1, axis=1)[:, :k]
   top_s = np.take_along_axis(S_MxN, top, 1)
-  same = query_frames is db_frames
-  q_cache = FeatureCache(query_frames, params)
-  db_cache = q_cache if same else FeatureCache(db_frames, params)
+  verifier = verifier or Verifier(query_frames, db_frames, params)
   workers = workers or os.cpu_count() or 1
 
   def one(i: int):
@@ -156,8 +172,8 @@ def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *
     for j, s in zip(top[i], top_s[i]):
       if not np.isfinite(s):
         continue
-      n_in = verify_features(q_cache[i], db_cache[j], params).inliers
-      fused = float(s) + weight * inlier_score(n_in, params)
+      n_in = verifier.inliers(i, j)
+      fused = float(s) + weight * inlier_score(n_in, verifier.params)
       if fused > best[1]:
         best = (int(j), fused, n_in)
     return best
@@ -165,9 +181,9 @@ def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *
   needed = np.unique(top[np.isfinite(top_s)])
   with ThreadPoolExecutor(workers) as pool:
     # Every frame's features first, each by one thread (then the checks only read the caches).
-    list(pool.map(lambda j: db_cache[j], needed))
-    if not same:
-      list(pool.map(lambda i: q_cache[i], range(m)))
+    list(pool.map(lambda j: verifier.db[j], needed))
+    if verifier.queries is not verifier.db:
+      list(pool.map(lambda i: verifier.queries[i], range(m)))
     results = list(tqdm(pool.map(one, range(m)), total=m, desc="verify", unit="query", disable=not progress,
                         dynamic_ncols=True))
   candidates = np.array([r[0] for r in results], np.int64).reshape(m)

@@ -130,3 +130,25 @@ def test_feature_cache_computes_each_frame_once(monkeypatch):
   assert len(calls) == len(set(calls)) <= n  # ... yet every frame described at most once
   assert (cand[:2] == -1).all() and (cand[2:] >= 0).all()
   assert all(cand[i] <= i - 2 for i in range(2, n))
+
+
+def test_a_shared_verifier_checks_each_pair_once_across_rankings(monkeypatch):
+  """Two rankings of the same frames through one Verifier (the staged rows of `lcd eval`): the second
+  checks only the pairs the first did not, and both equal rankings with fresh verifiers."""
+  rng = np.random.default_rng(5)
+  frames = np.stack([texture(rng, 48, 96) for _ in range(8)])
+  n = len(frames)
+  allowed = np.arange(n)[None, :] <= np.arange(n)[:, None] - 2
+  S1 = np.where(allowed, rng.random((n, n)), -np.inf).astype(np.float32)
+  S2 = np.where(allowed, rng.random((n, n)), -np.inf).astype(np.float32)
+  fresh = [rerank(S, frames, frames, k=2) for S in (S1, S2)]
+  checked = []
+  real_verify = geometry.verify_features
+  monkeypatch.setattr(geometry, "verify_features", lambda a, b, p: checked.append(1) or real_verify(a, b, p))
+  verifier = geometry.Verifier(frames, frames)
+  shared = [rerank(S, frames, frames, k=2, verifier=verifier) for S in (S1, S2)]
+  for a, b in zip(fresh, shared):
+    for x, y in zip(a, b):
+      np.testing.assert_array_equal(x, y)
+  top = lambda S: {(i, int(j)) for i in range(n) for j in np.argsort(-S[i])[:2] if np.isfinite(S[i, j])}
+  assert len(checked) == len(top(S1) | top(S2)) < len(top(S1)) + len(top(S2))

@@ -129,9 +129,11 @@ class Stages:
 
 
 def staged_result(S_MxN: np.ndarray, dataset: Dataset, stages: Stages, *, exclude: int | None = None,
-                  tolerance: int | None = None, verbose: bool = True) -> tuple[dict, np.ndarray, str | None]:
+                  tolerance: int | None = None, verbose: bool = True,
+                  verifier: geometry.Verifier | None = None) -> tuple[dict, np.ndarray, str | None]:
   """PROTOCOL.md metrics of S after `stages` (sequence matching, then geometric re-ranking).
 
+  verifier: ORB features and checked pairs of `dataset` shared with its other staged rows.
   Returns (metrics, the staged similarity, why verification was skipped or None)."""
   in_seq = dataset.protocol == IN_SEQUENCE
   w = protocol.effective_exclude(dataset, exclude) if in_seq else None
@@ -145,7 +147,7 @@ def staged_result(S_MxN: np.ndarray, dataset: Dataset, stages: Stages, *, exclud
     if ok:
       queries = dataset.frames if dataset.queries is None else dataset.queries
       cand, score, _ = geometry.rerank(Z, queries, dataset.frames, k=stages.verify, weight=stages.verify_weight,
-                                       progress=verbose)
+                                       progress=verbose, verifier=verifier)
       tol = (dataset.tolerance if tolerance is None else int(tolerance)) if in_seq else 0
       res = protocol.evaluate_candidates(cand, score, dataset.gt, in_sequence=in_seq, tolerance=tol)
       res.update(exclude=w or 0, tolerance=tol, candidates=cand, scores=score)
@@ -182,6 +184,8 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
   sequence_skipped = stages.seq > 1 and not dataset.ordered
   if sequence_skipped:
     print(f"eval: {dataset.name}: {sequence.UNORDERED}", file=sys.stderr)
+  # The staged rows re-rank the same frames: each ORB feature and each checked pair once for all.
+  verifier = geometry.Verifier(baselines_lib.query_images(dataset), dataset.frames) if stages.verify > 0 else None
   for name, m in methods.items():
     method = as_method(name, m)
     t0 = time.perf_counter()
@@ -200,7 +204,8 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
     if own.active and (staged_methods is None or name in staged_methods):
       staged = name + own.suffix()
       t0 = time.perf_counter()
-      res, Z, skipped = staged_result(S, dataset, own, exclude=exclude, tolerance=tolerance, verbose=verbose)
+      res, Z, skipped = staged_result(S, dataset, own, exclude=exclude, tolerance=tolerance, verbose=verbose,
+                                      verifier=verifier)
       if verbose:
         print(f"eval: {staged}: R@1 {res['r_at_1']:.4f}  ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
       rows.append({**_row(staged, res, None), **({"verify_skipped": skipped} if skipped else {})})
