@@ -33,8 +33,9 @@ def ctrl_c_deferred():
   """Ctrl-C during the block is raised when it ends: an interrupted orbax save leaves a temporary
   directory that a second save of the same step cannot remove, and a training step must not be
   taken without being counted (its checkpoint would be labelled one step short)."""
-  if threading.current_thread() is not threading.main_thread():
-    yield
+  if (threading.current_thread() is not threading.main_thread()
+      or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+    yield   # an ignored or custom SIGINT handler stays in charge
     return
   received = []
   previous = signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))

@@ -165,6 +165,8 @@ def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *
   top = np.argpartition(-S_MxN, k - 1, axis=1)[:, :k]
   top_s = np.take_along_axis(S_MxN, top, 1)
   verifier = verifier or Verifier(query_frames, db_frames, params)
+  require(verifier.params == params and verifier.queries.frames is query_frames and verifier.db.frames is db_frames,
+          "rerank: the verifier was made for other frames or other geometric params")
   workers = workers or os.cpu_count() or 1
 
   def one(i: int):
@@ -180,7 +182,7 @@ def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *
 
   needed = np.unique(top[np.isfinite(top_s)])
   with ThreadPoolExecutor(workers) as pool:
-    # Every frame's features first, each by one thread (then the checks only read the caches).
+    # Every frame's features first, each by one thread (then the checks only read the feature caches).
     list(pool.map(lambda j: verifier.db[j], needed))
     if verifier.queries is not verifier.db:
       list(pool.map(lambda i: verifier.queries[i], range(m)))

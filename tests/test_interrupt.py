@@ -17,6 +17,7 @@ import time
 
 import jax
 import numpy as np
+import pytest
 
 import lcd_jax
 from lcd_jax import checkpoint
@@ -56,14 +57,18 @@ class _Progress:
   """The child's stderr, read live by a thread: the steps its progress bar has shown, and the text."""
 
   def __init__(self, proc):
-    self.steps, self.text = [], ""
+    self.text = ""
     self.reader = threading.Thread(target=self._read, args=(proc.stderr,), daemon=True)
     self.reader.start()
 
   def _read(self, stream) -> None:
     for chunk in iter(lambda: stream.read(64), ""):
       self.text += chunk
-      self.steps += [int(m) for m in re.findall(r"(\d+)/%s " % OVERRIDES["num_steps"], chunk)]
+
+  @property
+  def steps(self) -> list[int]:
+    # Parsed from the whole text: a bar's "12/60 " may straddle two chunks.
+    return [int(m) for m in re.findall(r"(\d+)/%s " % OVERRIDES["num_steps"], self.text)]
 
 
 def test_sigint_then_resume_is_bit_equal_to_an_uninterrupted_run(tmp_path):
@@ -79,8 +84,12 @@ def test_sigint_then_resume_is_bit_equal_to_an_uninterrupted_run(tmp_path):
   deadline = time.time() + 240
   while time.time() < deadline and not any(s >= 5 for s in progress.steps) and proc.poll() is None:
     time.sleep(0.01)
+  assert proc.poll() is None, "the run finished before it could be interrupted"
   proc.send_signal(signal.SIGINT)
-  proc.wait(timeout=120)
+  try:
+    proc.wait(timeout=120)
+  finally:
+    proc.kill()   # a no-op once it has exited
   progress.reader.join(timeout=10)  # stderr closes when the child exits
   assert proc.returncode == 130 and "interrupted" in progress.text, progress.text[-2000:]
   stopped = checkpoint.latest_step(split)
@@ -90,14 +99,12 @@ def test_sigint_then_resume_is_bit_equal_to_an_uninterrupted_run(tmp_path):
   a, b = lcd_jax.load(full).variables, lcd_jax.load(split).variables
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-  logged = _logged_steps(split)
-  assert logged == sorted(set(logged)) and logged[-1] == 60     # no line lost or repeated across the interrupt
+  assert _logged_steps(split) == list(range(2, 61, 2))     # no line lost or repeated across the interrupt
 
 
 def test_ctrl_c_during_a_checkpoint_save_is_raised_after_it(tmp_path, monkeypatch):
   import jax.numpy as jnp
   if threading.current_thread() is not threading.main_thread():
-    import pytest
     pytest.skip("signal handlers need the main thread")
   mngr = checkpoint.manager(str(tmp_path))
   real_save = mngr.save
@@ -116,6 +123,20 @@ def test_ctrl_c_during_a_checkpoint_save_is_raised_after_it(tmp_path, monkeypatc
   assert raised and checkpoint.latest_step(str(tmp_path)) == 1
   restored = checkpoint.restore_params(str(tmp_path), {"w": jax.ShapeDtypeStruct((3,), np.float32)})
   np.testing.assert_array_equal(np.asarray(restored["w"]), np.ones(3))
+
+
+def test_an_ignored_ctrl_c_stays_ignored_in_a_deferred_block():
+  if threading.current_thread() is not threading.main_thread():
+    pytest.skip("signal handlers need the main thread")
+  previous = signal.signal(signal.SIGINT, signal.SIG_IGN)   # as for a job started with `nohup` or `&`
+  try:
+    with checkpoint.ctrl_c_deferred():
+      os.kill(os.getpid(), signal.SIGINT)
+      time.sleep(0.05)
+  except KeyboardInterrupt:   # caught here: an escaped one would stop the whole test session
+    pytest.fail("an ignored SIGINT became a KeyboardInterrupt")
+  finally:
+    signal.signal(signal.SIGINT, previous)
 
 
 KILL_MID_SAVE = r"""

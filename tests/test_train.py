@@ -93,7 +93,8 @@ def test_interrupted_run_resumes_to_identical_parameters(tiny_npz, tmp_path):
   assert steps == [2, 3, 4, 6]  # the stop at 3 logs once; nothing duplicated after resume
 
 
-def test_ctrl_c_inside_a_step_checkpoints_that_step_and_resumes_exactly(tiny_npz, tmp_path, monkeypatch):
+@pytest.mark.parametrize("at,saved", [(2, 2), (6, None)])   # a step that logs; the last step (not yet finished)
+def test_ctrl_c_inside_a_step_checkpoints_that_step_and_resumes_exactly(tiny_npz, tmp_path, monkeypatch, at, saved):
   import signal
   import threading
   if threading.current_thread() is not threading.main_thread():
@@ -108,7 +109,7 @@ def test_ctrl_c_inside_a_step_checkpoints_that_step_and_resumes_exactly(tiny_npz
     def step(state, batch, rng):
       out = step_fn(state, batch, rng)
       calls.append(1)
-      if len(calls) == 3:
+      if len(calls) == at:
         os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C lands after the step ran, before the loop counts it
         time.sleep(0.05)
       return out
@@ -118,10 +119,11 @@ def test_ctrl_c_inside_a_step_checkpoints_that_step_and_resumes_exactly(tiny_npz
   split_dir = str(tmp_path / "split")
   with pytest.raises(KeyboardInterrupt):
     loop.train_and_evaluate(config, split_dir, progress=False)
-  assert lcd_jax.checkpoint.latest_step(split_dir) == 3
+  assert lcd_jax.checkpoint.latest_step(split_dir) == saved
   monkeypatch.setattr(loop, "make_step", make_step)
   resumed = loop.train_and_evaluate(config, split_dir, progress=False)
   chex.assert_trees_all_equal(resumed.params, full.params)
+  assert [json.loads(l)["step"] for l in open(os.path.join(split_dir, "metrics.jsonl"))] == [2, 4, 6]
 
 
 def test_loop_keeps_at_most_two_steps_in_flight(tiny_npz, tmp_path, monkeypatch):

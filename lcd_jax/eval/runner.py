@@ -184,8 +184,9 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
   sequence_skipped = stages.seq > 1 and not dataset.ordered
   if sequence_skipped:
     print(f"eval: {dataset.name}: {sequence.UNORDERED}", file=sys.stderr)
-  # The staged rows re-rank the same frames: each ORB feature and each checked pair once for all.
-  verifier = geometry.Verifier(baselines_lib.query_images(dataset), dataset.frames) if stages.verify > 0 else None
+  # One verifier, made by the first staged row: the rows re-rank the same frames, so each ORB feature
+  # and each checked pair is computed once for all of them.
+  verifier = None
   for name, m in methods.items():
     method = as_method(name, m)
     t0 = time.perf_counter()
@@ -204,6 +205,8 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
     if own.active and (staged_methods is None or name in staged_methods):
       staged = name + own.suffix()
       t0 = time.perf_counter()
+      if verifier is None and own.verify > 0:
+        verifier = geometry.Verifier(baselines_lib.query_images(dataset), dataset.frames)
       res, Z, skipped = staged_result(S, dataset, own, exclude=exclude, tolerance=tolerance, verbose=verbose,
                                       verifier=verifier)
       if verbose:

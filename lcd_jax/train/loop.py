@@ -162,17 +162,17 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
           # Two steps in flight at most: batches are still prepared during compute, and the bar
           # follows the finished steps.
           jax.block_until_ready(in_flight.popleft())
-        with checkpoint.ctrl_c_deferred():  # a step taken is a step counted
+        with checkpoint.ctrl_c_deferred():  # a step taken is a step counted, and queued for the log
           state, metrics = step_fn(state, batch, step_rng)
           in_flight.append(metrics)
           step += 1
-        images_since += int(config.batch_size)
-        bar.update(1)
-        if step % int(config.log_every) == 0 or step == end:
-          dt = time.perf_counter() - t0
-          train_seconds += dt
-          pending.append((step, metrics, dt, images_since))
-          t0, images_since = time.perf_counter(), 0
+          images_since += int(config.batch_size)
+          bar.update(1)
+          if step % int(config.log_every) == 0 or step == end:
+            dt = time.perf_counter() - t0
+            train_seconds += dt
+            pending.append((step, metrics, dt, images_since))
+            t0, images_since = time.perf_counter(), 0
         if selecting and (step % select_every == 0 or step == int(config.num_steps)):
           params = jax.device_get(state.params)
           chosen = selection.record(workdir, chosen, step, task.select_score(module, params, config, data), params)
@@ -192,8 +192,12 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
         if checkpointing:
           checkpoint.save(mngr, step, state)
     except KeyboardInterrupt:
-      # Not when the interrupt came during this step's own save (it completes first, then raises).
-      if step > start and mngr.latest_step() != step:
+      # Not when the interrupt came during this step's own save (it completes first, then raises),
+      # nor before this step's selection score or final fitting were done: the previous checkpoint
+      # resumes exactly instead.
+      unfinished = step == int(config.num_steps) or (
+          selecting and step % select_every == 0 and step not in chosen.scores)
+      if step > start and mngr.latest_step() != step and not unfinished:
         write_logs(log, wait=True)
         checkpoint.save(mngr, step, state)
       raise
