@@ -104,6 +104,7 @@ def _loss_and_maps(module):
   def fn(params, x):
     recon, inter = module.apply({"params": params}, x)
     return jnp.mean((recon - x) ** 2), (recon, inter)
+  # Unoptimised: both backends' programs compile faster, and they are compared only with each other.
   return jax.jit(jax.value_and_grad(fn, has_aux=True), compiler_options={"xla_backend_optimization_level": 0})
 
 

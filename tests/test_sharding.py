@@ -20,9 +20,14 @@ from lcd_jax.errors import LcdError
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def _device_env(devices: int) -> dict:
+  """This process's environment with `devices` CPU devices (the test session's XLA flags kept)."""
+  flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
+  return dict(os.environ, XLA_FLAGS=flags)
+
+
 def _run(code: str, devices: int = 4, extra_env: dict | None = None, timeout: int = 240) -> dict:
-  env = dict(os.environ)
-  env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
+  env = _device_env(devices)
   env.update(extra_env or {})
   proc = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], cwd=REPO, env=env, capture_output=True,
                         text=True, timeout=timeout)
@@ -226,7 +231,7 @@ def test_checkpoint_of_a_4_device_run_resumes_on_1_device(tiny_npz, tmp_path):
   if jax.device_count() != 1:
     pytest.skip("needs a 1-device test process")
   workdir = str(tmp_path / "split")
-  env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4")
+  env = _device_env(4)
   proc = subprocess.run([sys.executable, "-c", FOUR_DEVICE_RUN, tiny_npz, workdir, "3"], cwd=REPO, env=env,
                         capture_output=True, text=True, timeout=240)
   assert proc.returncode == 0, proc.stderr[-4000:]
