@@ -1,5 +1,5 @@
 """The general place descriptor: one Siamese embedding trained on many kinds of place, fused
-with HOG, each part whitened on the training pairs.
+with HOG at two cell sizes, each part whitened on the training pairs.
 
 lcd train --config configs/general_siamese.py --workdir runs/general          # worlds 1-3 (the demo)
 lcd train --config configs/general_siamese.py --workdir runs/general_real --config.num_steps=1600 \
@@ -12,8 +12,12 @@ night), so it learns from several procedural worlds (seeds 1-3; the demo tests o
 and, where ../shared is present, from real cross-condition pairs. Every image is resized to
 64 x 128, a middle ground between the world's 96 x 336 and SPED's ~74 x 99 (HOG there:
 world 1 R@1 0.488 vs 0.529 at 96 x 336; SPED's first fifths 0.506 vs 0.494 at 64 x 96),
-whose HOG (3,780 values) is small enough to whiten; the high-passed pixels (8,192) are not,
-so the fusion is net + HOG. Recipe as the Nordland one (configs/nordland_siamese.py):
+whose HOG (3,780 values) is small enough to whiten; the high-passed pixels (8,192) are not.
+The fusion is net 0.3 + HOG 0.4 + HOG of 16-pixel cells 0.3 (squared distances), each part
+whitened and then reduced to its leading 1,024 / 256 directions (1,536 values in all). On
+the held-out sets the whitened HOGs alone beat the net alone, and together they beat the
+earlier net 0.6 + HOG 0.4: R@1 SPED 0.669 -> 0.744, Nordland 0.519 -> 0.565, world 4 0.494 ->
+0.540 (experiments/2026-12-20_whitened_hog_fusion.md). Recipe as the Nordland one (configs/nordland_siamese.py):
 semi-hard triplets from scratch, weight decay, the fused and whitened descriptor;
 photometric jitter (brightness, contrast, gamma, blur) and 2-pixel shifts, since the
 cameras it will meet differ from these.
@@ -37,8 +41,11 @@ def get_config() -> ml_collections.ConfigDict:
   c.model.lca_dim = 16
   c.model.head = "embedding"
   c.model.embed_dim = 256
-  c.model.hog_weight = 0.4                  # squared distance 0.6 net + 0.4 HOG (no pixel part)
+  c.model.hog_weight = 0.4                  # squared distance 0.3 net + 0.4 HOG + 0.3 coarse HOG
+  c.model.hog_coarse_weight = 0.3
   c.model.whiten = "pairs"
+  c.model.whiten_dims.hog = 1024            # 4,792 -> 1,536 dimensions, as accurate on the tuning sets
+  c.model.whiten_dims.hog_coarse = 256
   c.loss = "triplet"
   c.mining = "semi_hard"
   c.margin = 0.3

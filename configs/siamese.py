@@ -43,13 +43,17 @@ def get_config() -> ml_collections.ConfigDict:
   c.model.patch_eps = 0.02                  # patch / patch_raw: added to the local std (pixels in [0, 1])
   c.model.pixel_weight = 0.0                # > 0 (embedding head): fuse e with a high-passed-pixel descriptor, weight w
   c.model.pixel_window = 4                  # pixel_weight > 0: its local-mean window (pixels)
-  c.model.hog_weight = 0.0                  # > 0 (embedding head): fuse HOG in too, weight v (w + v < 1)
+  c.model.hog_weight = 0.0                  # > 0 (embedding head): fuse HOG in too, weight v (w + v + c < 1)
+  c.model.hog_coarse_weight = 0.0           # > 0 (embedding head): fuse HOG of 16-pixel cells in too, weight c
   c.model.pixel_in_loss = False             # pixel_weight > 0: train on the fused distance too (else e alone)
   c.model.tta_shifts = ()                   # embedding head, describe only: average e over these horizontal shifts
   c.model.members = 1                       # embedding head: > 1 trains an ensemble of encoders + heads (e joined)
   c.model.whiten = "none"                   # embedding head: pairs = whiten each descriptor part with a map fitted
                                             # after training on the training pairs (models/whitening.py)
   c.model.whiten_shrink = 1.0               # whiten = pairs: shrinkage s (eigenvalues + s x their mean)
+  c.model.whiten_dims = ml_collections.ConfigDict({"net": 0, "pixel": 0, "hog": 0, "hog_coarse": 0})
+  #                                           whiten = pairs: dimensions each part keeps (its principal ones
+  #                                           after whitening); 0: all
 
   c.loss = "bce"                            # bce | contrastive | triplet
   c.margin = 0.5                            # contrastive / triplet margin (distance units)

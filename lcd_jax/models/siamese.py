@@ -23,14 +23,16 @@ Heads (`model.head`):
   [sqrt(1 - w) e, sqrt(w) p], p = `pixel_descriptor` (high-passed pixels, no
   parameters), so its squared distance is the w-weighted mix of the two. The
   loss trains e alone unless `pixel_in_loss`. `hog_weight` v > 0 fuses HOG in
-  too: [sqrt(1 - w - v) e, sqrt(w) p, sqrt(v) HOG]. `tta_shifts`: outside training, e
+  too: [sqrt(1 - w - v) e, sqrt(w) p, sqrt(v) HOG]; `hog_coarse_weight` c > 0 adds HOG of
+  16-pixel cells, sqrt(c) HOG16 (the net's weight is then 1 - w - v - c). `tta_shifts`: outside training, e
   is averaged over those horizontal shifts of the image (edges replicated).
 - ensemble (embedding head, `members` M > 1): M (encoder, head) pairs, params
   "encoder", "head", "encoder1", "head1", ...; e = [e_1, ..., e_M] / sqrt(M); the
   triplet loss trains every member on its own distances (train/siamese.py).
 - whitening (embedding head, `whiten="pairs"`): every part of the descriptor (e, and p and
   HOG when fused) goes through a linear map fitted after training on the training split's
-  positive pairs (`whitening.py`), params "whiten_net", "whiten_pixel", "whiten_hog".
+  positive pairs (`whitening.py`), params "whiten_net", "whiten_pixel", "whiten_hog",
+  "whiten_hog_coarse".
 
 Params: {"encoder": <same tree as DeconvNetAE's encoder>, "head": {...}}.
 `describe` returns f (concat head) or e (embedding head; fused / shift-averaged
@@ -55,6 +57,8 @@ DISTANCES = ("cosine", "euclidean", "mahalanobis")
 INPUT_NORMS = ("none", "standardize", "patch", "patch_raw")
 BRANCH_FEATURES = ("code", "high")
 WHITENINGS = ("none", "pairs")
+WHITENED_PARTS = ("net", "pixel", "hog", "hog_coarse")   # the descriptor's parts (`descriptor_parts`)
+COARSE_HOG_CELL = 16   # hog_coarse_weight's HOG: cells twice HOG's, the layout at a scale a viewpoint shift moves less
 
 
 def standardize(x_BxHxWx1: jax.Array, spread: float = 0.25) -> jax.Array:
@@ -252,11 +256,13 @@ class SiameseNet(nn.Module):
   pixel_weight: float = 0.0   # > 0 (embedding head): descriptor = [sqrt(1 - w) e, sqrt(w) pixel_descriptor]
   pixel_window: int = 4       # pixel_weight > 0: the high-pass window of `pixel_descriptor`
   hog_weight: float = 0.0     # > 0 (embedding head): HOG (`hog_descriptor`) fused in too, with this weight
+  hog_coarse_weight: float = 0.0  # > 0 (embedding head): HOG of 16-pixel cells fused in too, with this weight
   pixel_in_loss: bool = False  # pixel_weight > 0: train on the fused distance too (else: e alone)
   tta_shifts: Sequence[int] = ()  # embedding head, not training: e averaged over these horizontal shifts
   members: int = 1            # embedding head: > 1 trains an ensemble of (encoder, head) pairs, e joined
   whiten: str = "none"        # embedding head: "pairs" = each descriptor part whitened by a map fitted after
                               # training on the training pairs (`whitening.py`); "none"
+  whiten_dims: Sequence[tuple[str, int]] = ()   # whiten = "pairs": (part, dimensions kept; 0: all) pairs
 
   @property
   def feature_dim(self) -> int:
@@ -280,10 +286,12 @@ class SiameseNet(nn.Module):
                            for m in range(1, int(self.members))]
     self.extra_heads = [EmbeddingHead(self.embed_dim, self.distance, self.dropout, name=f"head{m}")
                         for m in range(1, int(self.members))]
-    if self.whiten == "pairs":   # params "whiten_net", "whiten_pixel", "whiten_hog" (for the parts in use)
-      self.whiten_net = Whitening()
-      self.whiten_pixel = Whitening()
-      self.whiten_hog = Whitening()
+    if self.whiten == "pairs":   # params "whiten_<part>" for the parts in use
+      dims = dict(self.whiten_dims)
+      self.whiten_net = Whitening(dims.get("net", 0))
+      self.whiten_pixel = Whitening(dims.get("pixel", 0))
+      self.whiten_hog = Whitening(dims.get("hog", 0))
+      self.whiten_hog_coarse = Whitening(dims.get("hog_coarse", 0))
 
   def branch(self, x_BxHxWx1: jax.Array, member: int = 0) -> tuple[jax.Array, jax.Array]:
     """(f_BxD L2-normalised code, pre-LCA maps flattened) of ensemble member `member`."""
@@ -299,12 +307,15 @@ class SiameseNet(nn.Module):
 
   def descriptor_parts(self, e_BxE: jax.Array, x_BxHxWx1: jax.Array) -> dict:
     """The descriptor's parts before whitening: {"net": e, "pixel": p (pixel_weight > 0),
-    "hog": h (hog_weight > 0)}, each L2-normalised."""
+    "hog": h (hog_weight > 0), "hog_coarse": HOG of 16-pixel cells (hog_coarse_weight > 0)},
+    each L2-normalised."""
     parts = {"net": e_BxE}
     if float(self.pixel_weight) > 0:
       parts["pixel"] = pixel_descriptor(x_BxHxWx1, self.pixel_window)
     if float(self.hog_weight) > 0:
       parts["hog"] = hog_descriptor(x_BxHxWx1)
+    if float(self.hog_coarse_weight) > 0:
+      parts["hog_coarse"] = hog_descriptor(x_BxHxWx1, cell=COARSE_HOG_CELL)
     return parts
 
   def eval_parts(self, x_BxHxWx1: jax.Array) -> dict:
@@ -313,14 +324,15 @@ class SiameseNet(nn.Module):
     return self.descriptor_parts(self.embed_eval(x_BxHxWx1), x_BxHxWx1)
 
   def fuse(self, e_BxE: jax.Array, x_BxHxWx1: jax.Array) -> jax.Array:
-    """pixel_weight w > 0 (and / or hog_weight v > 0): [sqrt(1 - w - v) e, sqrt(w) p, sqrt(v) h]
-    (unit norm), so that the squared euclidean distance (and the cosine) is that mix of the
-    embedding's, the pixel descriptor's and HOG's. whiten = "pairs": each part whitened first."""
-    w, v = float(self.pixel_weight), float(self.hog_weight)
+    """pixel_weight w > 0 (and / or hog_weight v, hog_coarse_weight c > 0): [sqrt(1 - w - v - c) e,
+    sqrt(w) p, sqrt(v) h, sqrt(c) h16] (unit norm), so that the squared euclidean distance (and the
+    cosine) is that mix of the parts'. whiten = "pairs": each part whitened first."""
+    weights = {"pixel": float(self.pixel_weight), "hog": float(self.hog_weight),
+               "hog_coarse": float(self.hog_coarse_weight)}
+    weights["net"] = 1.0 - sum(weights.values())
     parts = self.descriptor_parts(e_BxE, x_BxHxWx1)
     if self.whiten == "pairs":
       parts = {k: getattr(self, f"whiten_{k}")(p) for k, p in parts.items()}
-    weights = {"net": 1.0 - w - v, "pixel": w, "hog": v}
     if len(parts) == 1:
       return parts["net"]
     return jnp.concatenate([jnp.sqrt(weights[k]) * p for k, p in parts.items()], axis=-1)
@@ -391,13 +403,17 @@ def _ints(v) -> tuple[int, ...]:
 MAX_WHITEN_DIM = 4096   # a whitening map is D x D (4,096: 64 MB, fitted in ~20 s here)
 
 
-def _check_whiten_dims(model_config, pixel_weight: float, hog_weight: float, members: int) -> None:
+def _check_whiten_dims(model_config, pixel_weight: float, hog_weight: float, hog_coarse_weight: float,
+                       members: int) -> None:
   h, w = (int(v) for v in model_config.input_size)
   dims = {"embedding": int(model_config.embed_dim) * members}
   if pixel_weight > 0:
     dims["pixel"] = h * w
+  image = jax.ShapeDtypeStruct((1, h, w, 1), jnp.float32)
   if hog_weight > 0:
-    dims["HOG"] = jax.eval_shape(hog_descriptor, jax.ShapeDtypeStruct((1, h, w, 1), jnp.float32)).shape[-1]
+    dims["HOG"] = jax.eval_shape(hog_descriptor, image).shape[-1]
+  if hog_coarse_weight > 0:
+    dims["coarse HOG"] = jax.eval_shape(lambda x: hog_descriptor(x, cell=COARSE_HOG_CELL), image).shape[-1]
   for part, d in dims.items():
     require(d <= MAX_WHITEN_DIM,
             f"config.model.whiten=pairs: the {part} part has {d:,} dimensions at {h}x{w}, and its whitening "
@@ -429,11 +445,14 @@ def build_siamese(model_config) -> SiameseNet:
           f"config.model.pixel_weight={pixel_weight}, pixel_window={pixel_window}: need a weight in [0, 1) "
           "and a window of >= 1 pixel")
   hog_weight = float(model_config.hog_weight)
-  require(hog_weight >= 0.0 and pixel_weight + hog_weight < 1.0,
-          f"config.model.pixel_weight={pixel_weight} + hog_weight={hog_weight}: weights >= 0 summing to under 1")
-  require(pixel_weight + hog_weight == 0.0 or (head == "embedding" and distance != "mahalanobis"),
-          f"config.model.pixel_weight={pixel_weight} / hog_weight={hog_weight} fuse the embedding with "
-          "hand-made descriptors: that needs model.head=embedding with distance euclidean or cosine")
+  hog_coarse_weight = float(model_config.hog_coarse_weight)
+  hand_made = pixel_weight + hog_weight + hog_coarse_weight
+  weights = f"config.model.pixel_weight={pixel_weight}, hog_weight={hog_weight}, hog_coarse_weight={hog_coarse_weight}"
+  require(min(hog_weight, hog_coarse_weight) >= 0.0 and hand_made < 1.0,
+          f"{weights}: weights >= 0 summing to under 1 (the rest is the embedding's)")
+  require(hand_made == 0.0 or (head == "embedding" and distance != "mahalanobis"),
+          f"{weights} fuse the embedding with hand-made descriptors: that needs model.head=embedding "
+          "with distance euclidean or cosine")
   tta_shifts = _ints(model_config.tta_shifts)
   w = int(model_config.input_size[1])
   require(all(abs(v) < w for v in tta_shifts), f"config.model.tta_shifts={tta_shifts}: shifts must be under the "
@@ -446,8 +465,18 @@ def build_siamese(model_config) -> SiameseNet:
   require(whiten in WHITENINGS and (whiten == "none" or (head == "embedding" and distance != "mahalanobis")),
           f"config.model.whiten={whiten!r}: use one of {', '.join(WHITENINGS)}; \"pairs\" needs "
           "model.head=embedding with distance euclidean or cosine")
+  if hog_coarse_weight > 0:
+    h, w = (int(v) for v in model_config.input_size)
+    side = 2 * COARSE_HOG_CELL   # HOG's 2 x 2 cell blocks
+    require(min(h, w) >= side, f"config.model.hog_coarse_weight={hog_coarse_weight}: its HOG of {COARSE_HOG_CELL}-pixel "
+                               f"cells needs model.input_size of at least {side} x {side}, got {h} x {w}; "
+                               "enlarge the input or set hog_coarse_weight=0")
+  whiten_dims = tuple((str(k), int(v)) for k, v in dict(model_config.whiten_dims).items())
+  require(all(k in WHITENED_PARTS and v >= 0 for k, v in whiten_dims),
+          f"config.model.whiten_dims={dict(whiten_dims)}: give dimensions >= 0 (0: all) for the parts "
+          f"{', '.join(WHITENED_PARTS)}")
   if whiten == "pairs":
-    _check_whiten_dims(model_config, pixel_weight, hog_weight, members)
+    _check_whiten_dims(model_config, pixel_weight, hog_weight, hog_coarse_weight, members)
   hidden = _ints(model_config.hidden)
   require(len(hidden) >= 1 and min(hidden) > 0,
           f"config.model.hidden={model_config.hidden}: give the positive widths of the hidden dense layers")
@@ -458,5 +487,6 @@ def build_siamese(model_config) -> SiameseNet:
                     input_norm=input_norm, activation=str(model_config.activation),
                     branch_feature=branch_feature, patch_window=patch_window, patch_eps=patch_eps,
                     pixel_weight=pixel_weight, pixel_window=pixel_window, hog_weight=hog_weight,
+                    hog_coarse_weight=hog_coarse_weight,
                     pixel_in_loss=bool(model_config.pixel_in_loss), tta_shifts=tta_shifts,
-                    members=members, whiten=whiten)
+                    members=members, whiten=whiten, whiten_dims=whiten_dims)

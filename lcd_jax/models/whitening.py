@@ -10,8 +10,10 @@ eigenvalues lambda and eigenvectors U),
 mu the mean descriptor and s the shrinkage (`shrink`; it keeps P well conditioned when
 there are fewer pairs than dimensions). A season change that moves every frame along the
 same directions (brightness, snow on the ground) is scaled down; directions that tell places
-apart are not. The map is a `Whitening` module's parameters: the identity until `fit` sets
-them (so an unfitted model describes exactly as without it), and the optimiser leaves them
+apart are not. With `dim`, P is followed by the `dim` principal directions of the whitened
+training descriptors (Lw's reduction step): the directions in which places spread most once
+the within-place ones are scaled down. The map is a `Whitening` module's parameters: the
+identity (or its first `dim` columns) until `fit` sets them, and the optimiser leaves them
 alone (`train.state.make_optimizer`: parameters under a top-level key starting with
 `whiten_` are fitted, not trained).
 """
@@ -30,19 +32,22 @@ PREFIX = "whiten_"   # top-level parameter keys of fitted (untrained) whitening 
 
 
 class Whitening(nn.Module):
-  """x (B, D) -> l2_normalize((x - mean) @ proj); mean 0 and proj = I until fitted."""
+  """x (B, D) -> l2_normalize((x - mean) @ proj), proj (D, dim or D); mean 0 and proj = the
+  identity's first columns until fitted."""
+  dim: int = 0   # output dimensions; 0: all D
 
   @nn.compact
   def __call__(self, x_BxD: jax.Array) -> jax.Array:
     d = x_BxD.shape[-1]
+    out = min(int(self.dim), d) or d
     mean = self.param("mean", nn.initializers.zeros_init(), (d,), jnp.float32)
-    proj = self.param("proj", lambda _, shape, dtype: jnp.eye(shape[0], dtype=dtype), (d, d), jnp.float32)
+    proj = self.param("proj", lambda _, shape, dtype: jnp.eye(*shape, dtype=dtype), (d, out), jnp.float32)
     z = (x_BxD - mean) @ proj
     return z / jnp.sqrt(jnp.sum(z * z, axis=-1, keepdims=True) + 1e-12)
 
 
-def fit(x_NxD: np.ndarray, pairs_Px2: np.ndarray, shrink: float = 1.0) -> dict:
-  """{"mean": (D,), "proj": (D, D)} float32 from descriptors and their positive pairs (see above)."""
+def fit(x_NxD: np.ndarray, pairs_Px2: np.ndarray, shrink: float = 1.0, dim: int = 0) -> dict:
+  """{"mean": (D,), "proj": (D, dim or D)} float32 from descriptors and their positive pairs (see above)."""
   x = np.asarray(x_NxD, np.float64)
   pairs = np.asarray(pairs_Px2, np.int64).reshape(-1, 2)
   require(x.ndim == 2 and len(x) >= 2, f"whitening: expected (N >= 2, D) descriptors, got shape {x.shape}")
@@ -52,7 +57,12 @@ def fit(x_NxD: np.ndarray, pairs_Px2: np.ndarray, shrink: float = 1.0) -> dict:
   lam, u = np.linalg.eigh(c_w)
   lam = np.maximum(lam, 0.0)
   lam = lam + float(shrink) * max(float(lam.mean()), 1e-12)
-  return {"mean": x.mean(0).astype(np.float32), "proj": (u / np.sqrt(lam)).astype(np.float32)}
+  mean, proj = x.mean(0), u / np.sqrt(lam)
+  if 0 < int(dim) < x.shape[1]:
+    z = (x - mean) @ proj
+    spread, directions = np.linalg.eigh(z.T @ z / len(z))
+    proj = proj @ directions[:, ::-1][:, :int(dim)]
+  return {"mean": mean.astype(np.float32), "proj": proj.astype(np.float32)}
 
 
 def within_pair_covariance(x_NxD: np.ndarray, pairs_Px2: np.ndarray) -> np.ndarray:

@@ -306,7 +306,8 @@ def after_training(module, params, config, data):
   parts = batched(lambda x: fn(variables, x), rel.images, int(config.eval.batch_size))
   fitted = dict(params)
   for name, x in parts.items():
-    fitted[f"{whitening.PREFIX}{name}"] = whitening.fit(x, rel.positives, float(config.model.whiten_shrink))
+    fitted[f"{whitening.PREFIX}{name}"] = whitening.fit(x, rel.positives, float(config.model.whiten_shrink),
+                                                        int(config.model.whiten_dims[name]))
   return fitted
 
 
