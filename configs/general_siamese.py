@@ -5,7 +5,7 @@ lcd train --config configs/general_siamese.py --workdir runs/general          # 
 lcd train --config configs/general_siamese.py --workdir runs/general_real --config.num_steps=1600 \
     "--config.data=$WORLDS;nordland:$S/nordland64/nordland64_A.npz;vprbench:$S/sped607,size=74x99"
     # WORLDS as below, S=../shared/datasets: also Nordland A's and SPED's first four fifths
-lcd eval --workdir runs/general --dataset SPEC --seq 10 --verify 5
+lcd eval --workdir runs/general --dataset SPEC --seq 15 --verify 5
 
 Places it must recognise are places it has never seen (other buildings, seasons, day and
 night), so it learns from several procedural worlds (seeds 1-3; the demo tests on seed 0)

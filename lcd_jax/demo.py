@@ -3,7 +3,7 @@
 Trains the general place descriptor (`configs/general_siamese.py`: a Siamese triplet
 embedding fused with HOG, whitened) on three procedural worlds (seeds 1-3), then scores
 it per PROTOCOL.md on a world it has never seen (seed 0) beside the classic baselines,
-each also after sequence matching and geometric re-ranking (`lcd eval --seq 10 --verify 5`),
+each also after sequence matching and geometric re-ranking (`lcd eval --seq 15 --verify 5`),
 streams that world through the online detector with its calibrated threshold, and
 corrects the world's drifting odometry with the loops it reported (`lcd slam`).
 Writes into the workdir: `model/` (the training workdir), `eval.json` with `eval_pr.png`
@@ -30,7 +30,7 @@ from lcd_jax.train.loop import train_and_evaluate
 CONFIGS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
 EVAL_WORLD = "synthetic:frames=2000,seed=0"
 BASELINES = ("raw", "patchnorm", "hog")
-STAGES = runner.Stages(seq=10, verify=5)
+STAGES = runner.Stages(seq=15, verify=5)   # as the detector's default
 
 
 def run_demo(workdir: str = "runs/demo", *, steps: int | None = None, train_spec: str | None = None,

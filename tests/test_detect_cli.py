@@ -5,15 +5,20 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 
 import numpy as np
 import pytest
 
 from lcd_jax.cli import main
+from lcd_jax.detector.config import default_config
 from tests.conftest import tiny_ae_config
 
 WORLD = "synthetic:frames=240,blocks=2,loops=1,speed=0.5,size=32x64,exclude=20"
+SEQUENCE = default_config().sequence
+# The first query whose trajectory has half its steps (min_fraction 0.5) past the 20-frame window.
+FIRST_SEQUENCE_QUERY = 20 + math.ceil(SEQUENCE / 2) - 1
 
 
 @pytest.fixture(scope="module")
@@ -113,17 +118,17 @@ def test_detect_default_pipeline_threshold_and_its_source(workdir, tmp_path, cap
   row = json.load(open(js))["rows"][0]
   assert row["mode"] == "sequence" and row["threshold"] == -100.0 and row["threshold_source"] == "given"
   assert "32 pixels high" in row["verify_skipped"]
-  # Every query reports its best match once half a 10-query trajectory can see the map (frame 24 on).
-  assert row["n_declared"] == 240 - 24
+  # Every query reports its best match once half a trajectory can see the map.
+  assert row["n_declared"] == 240 - FIRST_SEQUENCE_QUERY
   rc = main(["detect", "--workdir", workdir, "--dataset", WORLD, "--json", js, "--no-progress"])
   row = json.load(open(js))["rows"][0]
   assert rc == 0 and row["threshold"] == 2.5 and "no validation split with loops" in row["threshold_source"]
-  assert row["n_declared"] < 240 - 24
+  assert row["n_declared"] < 240 - FIRST_SEQUENCE_QUERY
 
 
 def test_detect_matches_single_frames_on_unordered_data(workdir, tmp_path, capsys):
   """ordered=0: no sequence matching (every query from frame 20, the window, reports its best match),
-  and the JSON says why; the same frames in order use 10-query trajectories (frame 24 on)."""
+  and the JSON says why; the same frames in order use the default trajectories (from FIRST_SEQUENCE_QUERY on)."""
   from lcd_jax.eval.sequence import UNORDERED
   js = str(tmp_path / "m.json")
   rc = main(["detect", "--workdir", workdir, "--dataset", WORLD + ",ordered=0", "--json", js, "--threshold", "-100",
@@ -134,7 +139,8 @@ def test_detect_matches_single_frames_on_unordered_data(workdir, tmp_path, capsy
   assert UNORDERED in capsys.readouterr().err
   main(["detect", "--workdir", workdir, "--dataset", WORLD, "--json", js, "--threshold", "-100", "--no-progress"])
   row = json.load(open(js))["rows"][0]
-  assert row["sequence"] == 10 and row["sequence_skipped"] is None and row["n_declared"] == 240 - 24
+  assert row["sequence"] == SEQUENCE and row["sequence_skipped"] is None
+  assert row["n_declared"] == 240 - FIRST_SEQUENCE_QUERY
 
 
 def test_detect_sweep_prints_table_one(workdir, tmp_path, capsys):

@@ -28,8 +28,8 @@ from lcd_jax.eval.protocol import true_positive_mask
 from lcd_jax.io_utils import atomic_write_json
 
 FILE = "detector_calibration.json"
-QUANTILE = 0.99
-MAX_QUERIES = 1500    # per dataset part: enough for a 1% quantile, a few seconds each
+QUANTILE = 0.995      # on world 4, 15-query sequences: precision 0.974 at recall 0.261 (0.99: 0.935 at 0.318)
+MAX_QUERIES = 1500    # per dataset part: enough for a 0.5% quantile, a few seconds each
 KEYS = ("mode", "sequence", "verify_top_k", "verify_weight", "size_correction", "center", "mask", "fill")
 
 
@@ -93,7 +93,7 @@ def threshold_for(workdir: str, model, config, image_size, *, progress: bool = T
   if os.path.exists(path):
     with open(path) as f:
       saved = json.load(f)
-    if saved.get("settings") != _settings(config) or "thresholds" not in saved:
+    if saved.get("settings") != _settings(config) or saved.get("quantile") != QUANTILE or "thresholds" not in saved:
       saved = None
   if saved is None:
     print(f"detector: calibrating the threshold on {model.config.data} (validation splits) -> {path}",

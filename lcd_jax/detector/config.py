@@ -18,7 +18,7 @@ def default_config() -> ml_collections.ConfigDict:
   # mode = sequence: score = the mean standardised similarity along the best trajectory of the last
   # `sequence` queries (eval/sequence.py), + verify_weight x inliers / (inliers + min_inliers) for the
   # best of its top `verify_top_k` candidates (geometry.py); a loop when score >= threshold.
-  c.sequence = 10
+  c.sequence = 15             # queries: of 10 / 15 / 20, the best R@100P on worlds 4, 6 and Nordland val (experiments/)
   c.verify_top_k = 5
   c.verify_weight = 2.0
   c.threshold = 2.5            # z-units; `lcd detect` uses the model's calibrated one (detector_calibration.json)

@@ -32,7 +32,7 @@ BOTH_WAYS = (-1.25, -1.0, -0.8, 0.8, 1.0, 1.25)
 
 @dataclasses.dataclass(frozen=True)
 class SequenceParams:
-  length: int = 10                 # queries per trajectory (1 = off)
+  length: int = 15                 # queries per trajectory (1 = off); the detector's default
   velocities: tuple | None = None  # database frames per query; None: BOTH_WAYS in-sequence, FORWARD across
   min_fraction: float = 0.5        # a trajectory needs at least this share of its steps inside the data
 
