@@ -179,6 +179,16 @@ def test_embedding_head(distance):
     assert variables["params"]["head"]["metric_L"].shape == (8, 8)
 
 
+@pytest.mark.parametrize("window", [1, 2, 3, 4, 6, 9])
+def test_local_mean_is_the_mean_of_the_pixels_that_exist(window):
+  from lcd_jax.models.siamese import local_mean
+  x = np.random.default_rng(window).random((2, 5, 7, 1)).astype(np.float32)
+  lo, hi = (window - 1) // 2, window // 2
+  want = np.array([[[x[b, max(0, r - lo):r + hi + 1, max(0, c - lo):c + hi + 1, 0].mean() for c in range(7)]
+                    for r in range(5)] for b in range(2)])
+  np.testing.assert_allclose(np.asarray(local_mean(jnp.asarray(x), window))[..., 0], want, rtol=1e-5, atol=1e-6)
+
+
 def test_patch_normalize_by_hand():
   from lcd_jax.models.siamese import patch_normalize
   x = np.zeros((1, 3, 3, 1), np.float32)

@@ -46,6 +46,7 @@ from typing import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from lcd_jax import losses
 from lcd_jax.errors import LcdError, require
@@ -90,11 +91,13 @@ def local_mean(x_BxHxWxC: jax.Array, window: int) -> jax.Array:
   y + window // 2, columns alike), of the pixels that exist (clipped at the borders)."""
   lo, hi = (window - 1) // 2, window // 2
   pad = ((0, 0), (lo, hi), (lo, hi), (0, 0))
-
-  def box(v):
-    return jax.lax.reduce_window(v, 0.0, jax.lax.add, (1, window, window, 1), (1, 1, 1, 1), pad)
-
-  return box(x_BxHxWxC) / box(jnp.ones((1,) + x_BxHxWxC.shape[1:], x_BxHxWxC.dtype))
+  box = jax.lax.reduce_window(x_BxHxWxC, 0.0, jax.lax.add, (1, window, window, 1), (1, 1, 1, 1), pad)
+  # Pixels per neighbourhood, from the shape alone (a box sum of ones would be constant-folded by
+  # XLA, which takes seconds and logs an alarm at every compile).
+  h, w = x_BxHxWxC.shape[1:3]
+  rows, cols = (np.minimum(np.arange(n) + hi, n - 1) - np.maximum(np.arange(n) - lo, 0) + 1 for n in (h, w))
+  count = np.outer(rows, cols).astype(np.float32)[None, :, :, None]
+  return box / count
 
 
 def pixel_descriptor(x_BxHxWx1: jax.Array, window: int = 4) -> jax.Array:
