@@ -15,9 +15,9 @@ world 1 R@1 0.488 vs 0.529 at 96 x 336; SPED's first fifths 0.506 vs 0.494 at 64
 whose HOG (3,780 values) is small enough to whiten; the high-passed pixels (8,192) are not.
 The fusion is net 0.3 + HOG 0.4 + HOG of 16-pixel cells 0.3 (squared distances), each part
 whitened and then reduced to its leading 1,024 / 256 directions (1,536 values in all). On
-the held-out sets the whitened HOGs alone beat the net alone, and together they beat the
-earlier net 0.6 + HOG 0.4: R@1 SPED 0.669 -> 0.744, Nordland 0.519 -> 0.565, world 4 0.494 ->
-0.540 (experiments/2026-12-20_whitened_hog_fusion.md). Recipe as the Nordland one (configs/nordland_siamese.py):
+the held-out sets the whitened HOGs alone beat the net alone, and together (reduced) they beat
+the earlier net 0.6 + HOG 0.4: R@1 SPED 0.669 -> 0.752, Nordland 0.519 -> 0.558, world 4 0.494 ->
+0.539 (experiments/2026-12-20_whitened_hog_fusion.md). Recipe as the Nordland one (configs/nordland_siamese.py):
 semi-hard triplets from scratch, weight decay, the fused and whitened descriptor;
 photometric jitter (brightness, contrast, gamma, blur) and 2-pixel shifts, since the
 cameras it will meet differ from these.

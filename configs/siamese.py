@@ -52,8 +52,8 @@ def get_config() -> ml_collections.ConfigDict:
                                             # after training on the training pairs (models/whitening.py)
   c.model.whiten_shrink = 1.0               # whiten = pairs: shrinkage s (eigenvalues + s x their mean)
   c.model.whiten_dims = ml_collections.ConfigDict({"net": 0, "pixel": 0, "hog": 0, "hog_coarse": 0})
-  #                                           whiten = pairs: dimensions each part keeps (its principal ones
-  #                                           after whitening); 0: all
+  #                                           whiten = pairs: the most dimensions each part keeps (its
+  #                                           principal ones after whitening); 0: all
 
   c.loss = "bce"                            # bce | contrastive | triplet
   c.margin = 0.5                            # contrastive / triplet margin (distance units)

@@ -169,3 +169,27 @@ def test_detect_masking_ablation_table(workdir, tmp_path, capsys):
   rows = json.load(open(js))["rows"]
   assert [r["mask"] for r in rows] == ["none", "labels"]
   assert rows[0]["single_low"]["n_queries"] == rows[1]["single_low"]["n_queries"] > 0
+
+
+def test_a_calibration_saved_with_another_quantile_is_refitted(tmp_path, monkeypatch):
+  """The saved file holds for its settings and its quantile; a file of the same settings fitted
+  at another quantile is fitted again (and rewritten), one of this quantile is reused."""
+  import types
+  from lcd_jax.detector import calibration
+  config = default_config()
+  fits = []
+
+  def fake_fit(model, cfg, **kwargs):
+    fits.append(1)
+    return {"thresholds": {"verified": 3.25}, "quantile": calibration.QUANTILE,
+            "settings": calibration._settings(cfg)}
+
+  monkeypatch.setattr(calibration, "fit_threshold", fake_fit)
+  model = types.SimpleNamespace(config=types.SimpleNamespace(data="synthetic:frames=50"))
+  path = tmp_path / calibration.FILE
+  path.write_text(json.dumps({"thresholds": {"verified": 9.0}, "quantile": 0.5,
+                              "settings": calibration._settings(config)}))
+  t, source = calibration.threshold_for(str(tmp_path), model, config, (96, 336), progress=False)
+  assert (t, len(fits)) == (3.25, 1) and json.load(open(path))["quantile"] == calibration.QUANTILE
+  t, _ = calibration.threshold_for(str(tmp_path), model, config, (96, 336), progress=False)
+  assert (t, len(fits)) == (3.25, 1)   # reused

@@ -126,6 +126,36 @@ def test_ctrl_c_inside_a_step_checkpoints_that_step_and_resumes_exactly(tiny_npz
   assert [json.loads(l)["step"] for l in open(os.path.join(split_dir, "metrics.jsonl"))] == [2, 4, 6]
 
 
+def test_ctrl_c_while_a_log_line_is_written_keeps_the_line(tiny_npz, tmp_path, monkeypatch):
+  """SIGINT after a line left the log queue, before it reached the file: the line is written, the
+  step checkpointed, and the resumed run logs every line once."""
+  import signal
+  import threading
+  if threading.current_thread() is not threading.main_thread():
+    pytest.skip("signal handlers need the main thread")
+  config = tiny_ae_config(tiny_npz, checkpoint_every=10)
+  make_schedule = loop.learning_rate_schedule
+
+  def interrupting_schedule(cfg):
+    schedule = make_schedule(cfg)
+
+    def rate(i):
+      if int(i) == 3:   # the learning rate of step 4's line, read while that line is written
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+      return schedule(i)
+    return rate
+
+  monkeypatch.setattr(loop, "learning_rate_schedule", interrupting_schedule)
+  split_dir = str(tmp_path / "split")
+  with pytest.raises(KeyboardInterrupt):
+    loop.train_and_evaluate(config, split_dir, progress=False)
+  assert lcd_jax.checkpoint.latest_step(split_dir) == 4
+  monkeypatch.setattr(loop, "learning_rate_schedule", make_schedule)
+  loop.train_and_evaluate(config, split_dir, progress=False)
+  assert [json.loads(l)["step"] for l in open(os.path.join(split_dir, "metrics.jsonl"))] == [2, 4, 6]
+
+
 def test_loop_keeps_at_most_two_steps_in_flight(tiny_npz, tmp_path, monkeypatch):
   # Steps slowed by a sleeping host callback pile up in the dispatch queue unless the loop waits for them.
   slow = jax.jit(lambda x: jax.pure_callback(lambda v: (time.sleep(0.05), v)[1],

@@ -42,11 +42,15 @@ def test_fit_whitens_the_within_pair_covariance():
 def test_fit_with_dim_keeps_the_principal_whitened_directions():
   """dim k: proj = P V_k, V_k the k leading eigenvectors of the whitened training descriptors'
   covariance; with k = D that is a rotation of the full map, so every distance is unchanged."""
+  assert not np.allclose(whitening.fit(np.random.default_rng(3).standard_normal((40, 4)), [[0, 1], [2, 3]], dim=4)
+                         ["proj"], whitening.fit(np.random.default_rng(3).standard_normal((40, 4)), [[0, 1], [2, 3]])
+                         ["proj"])   # k = D is rotated, not returned as is
   rng = np.random.default_rng(2)
   places = rng.standard_normal((300, 8)) * np.array([4.0, 3.0, 2.0, 1.0, 0.5, 0.5, 0.2, 0.1])
   x = np.concatenate([places, places + 0.2 * rng.standard_normal((300, 8))])
   pairs = np.stack([np.arange(300), np.arange(300) + 300], 1)
-  full, rotated, kept = (whitening.fit(x, pairs, dim=d) for d in (0, 8, 3))
+  full, rotated, kept, above = (whitening.fit(x, pairs, dim=d) for d in (0, 8, 3, 20))
+  np.testing.assert_array_equal(above["proj"], rotated["proj"])   # at most D
   assert kept["proj"].shape == (8, 3) and kept["proj"].dtype == np.float32
   z_full, z_rot, z_kept = ((x - w["mean"]) @ w["proj"] for w in (full, rotated, kept))
   np.testing.assert_allclose(z_rot @ z_rot.T, z_full @ z_full.T, rtol=1e-3, atol=1e-3)
@@ -91,7 +95,7 @@ def test_a_reduced_map_keeps_the_identity_s_first_columns_until_fitted():
 
 
 def test_train_fits_whitening_into_the_final_checkpoint(tmp_path):
-  """Training leaves the maps alone (identity at a mid-run checkpoint); the final checkpoint
+  """Training leaves the maps alone (the identity, or its first columns, at a mid-run checkpoint); the final checkpoint
   holds the fitted maps, and `describe` of the loaded model uses them."""
   from lcd_jax import checkpoint
   from lcd_jax.train import loop, siamese
@@ -170,10 +174,23 @@ def test_the_general_recipe_whitens_the_net_and_both_hogs():
                         jax.ShapeDtypeStruct((1, 64, 128, 1), np.float32)).shape == (1, 256 + 1024 + 256)
 
 
-def test_whiten_dims_refuse_an_unknown_part_or_a_negative_size():
+@pytest.mark.parametrize("change, message", [
+    ({"model.whiten_dims.hog": -1}, "give dimensions >= 0"),
+    ({"model.whiten_dims.net": 4, "model.pixel_in_loss": True}, "pixel_in_loss"),
+])
+def test_whiten_dims_refuse_a_bad_size(change, message):
+  from lcd_jax.models.siamese import build_siamese
+  config = apply_overrides(load_config(SIAMESE), {**TINY, "model.head": "embedding", "model.whiten": "pairs", **change})
+  with pytest.raises(LcdError, match=message):
+    build_siamese(config.model)
+  build_siamese(apply_overrides(config, {"model.whiten_dims.net": 9, "model.whiten_dims.hog": 0,
+                                         "model.pixel_in_loss": False}).model)   # 9 of 8: all 8
+
+
+def test_whiten_dims_refuse_an_unknown_part():
   from lcd_jax.models.siamese import build_siamese
   config = apply_overrides(load_config(SIAMESE), {**TINY, "model.head": "embedding", "model.whiten": "pairs"})
-  config.model.whiten_dims.hog = -1
+  config.model.whiten_dims.colour = 1
   with pytest.raises(LcdError, match="whiten_dims"):
     build_siamese(config.model)
 
@@ -192,3 +209,24 @@ def test_whiten_refuses_parts_too_wide_for_a_map():
   with pytest.raises(LcdError, match="HOG part has 16,236 dimensions"):
     build_siamese(config.model)
   build_siamese(apply_overrides(config, {"model.hog_weight": 0.0}).model)   # the embedding alone is fine
+
+
+def test_checkpoint_selection_scores_the_unwhitened_descriptor():
+  """Maps are fitted after training, so select_score drops them: a step scores as the same model
+  without whitening would, not through an unfitted map that crops HOG to its first columns."""
+  from lcd_jax.data.specs import load_dataset
+  from lcd_jax.train import siamese
+  world = load_dataset("synthetic:frames=240,blocks=2,loops=1,speed=0.5,size=32x64,exclude=20")
+  changes = {**TINY, "model.head": "embedding", "model.hog_weight": 0.5, "model.whiten": "pairs",
+             "model.whiten_dims.hog": 20}
+  config = apply_overrides(load_config(SIAMESE), changes)
+  module = siamese.build_model(config)
+  params = siamese.init_params(module, jax.random.key(0), config)
+  assert params["whiten_hog"]["proj"].shape == (108, 20)
+  plain_config = apply_overrides(config, {"model.whiten": "none"})
+  plain = siamese.build_model(plain_config)
+  plain_params = {k: v for k, v in params.items() if not k.startswith("whiten_")}
+  score = siamese.select_score(module, params, config, {"select": [world]})
+  assert score == siamese.select_score(plain, plain_params, plain_config, {"select": [world]})
+  cropped = lcd_jax.api.Model(config=config, module=module, variables={"params": params})
+  assert cropped.describe(world.frames[:2]).shape[1] == 8 + 20   # what it would have scored

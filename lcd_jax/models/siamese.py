@@ -265,7 +265,7 @@ class SiameseNet(nn.Module):
   members: int = 1            # embedding head: > 1 trains an ensemble of (encoder, head) pairs, e joined
   whiten: str = "none"        # embedding head: "pairs" = each descriptor part whitened by a map fitted after
                               # training on the training pairs (`whitening.py`); "none"
-  whiten_dims: Sequence[tuple[str, int]] = ()   # whiten = "pairs": (part, dimensions kept; 0: all) pairs
+  whiten_dims: Sequence[tuple[str, int]] = ()   # whiten = "pairs": (part, most dimensions kept; 0: all) pairs
 
   @property
   def feature_dim(self) -> int:
@@ -478,6 +478,9 @@ def build_siamese(model_config) -> SiameseNet:
   require(all(k in WHITENED_PARTS and v >= 0 for k, v in whiten_dims),
           f"config.model.whiten_dims={dict(whiten_dims)}: give dimensions >= 0 (0: all) for the parts "
           f"{', '.join(WHITENED_PARTS)}")
+  require(not (bool(model_config.pixel_in_loss) and any(v for _, v in whiten_dims)),
+          f"config.model.pixel_in_loss trains on the fused descriptor, which unfitted whitening maps that keep "
+          f"whiten_dims={dict(whiten_dims)} would crop; set the whiten_dims to 0 or pixel_in_loss=False")
   if whiten == "pairs":
     _check_whiten_dims(model_config, pixel_weight, hog_weight, hog_coarse_weight, members)
   hidden = _ints(model_config.hidden)

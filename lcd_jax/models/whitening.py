@@ -32,9 +32,9 @@ PREFIX = "whiten_"   # top-level parameter keys of fitted (untrained) whitening 
 
 
 class Whitening(nn.Module):
-  """x (B, D) -> l2_normalize((x - mean) @ proj), proj (D, dim or D); mean 0 and proj = the
-  identity's first columns until fitted."""
-  dim: int = 0   # output dimensions; 0: all D
+  """x (B, D) -> l2_normalize((x - mean) @ proj), proj (D, min(dim, D) or D); mean 0 and proj =
+  the identity's first columns until fitted."""
+  dim: int = 0   # most output dimensions; 0: all D
 
   @nn.compact
   def __call__(self, x_BxD: jax.Array) -> jax.Array:
@@ -47,7 +47,8 @@ class Whitening(nn.Module):
 
 
 def fit(x_NxD: np.ndarray, pairs_Px2: np.ndarray, shrink: float = 1.0, dim: int = 0) -> dict:
-  """{"mean": (D,), "proj": (D, dim or D)} float32 from descriptors and their positive pairs (see above)."""
+  """{"mean": (D,), "proj": (D, min(dim, D) or D)} float32 from descriptors and their positive pairs
+  (see above)."""
   x = np.asarray(x_NxD, np.float64)
   pairs = np.asarray(pairs_Px2, np.int64).reshape(-1, 2)
   require(x.ndim == 2 and len(x) >= 2, f"whitening: expected (N >= 2, D) descriptors, got shape {x.shape}")
@@ -58,10 +59,11 @@ def fit(x_NxD: np.ndarray, pairs_Px2: np.ndarray, shrink: float = 1.0, dim: int 
   lam = np.maximum(lam, 0.0)
   lam = lam + float(shrink) * max(float(lam.mean()), 1e-12)
   mean, proj = x.mean(0), u / np.sqrt(lam)
-  if 0 < int(dim) < x.shape[1]:
+  keep = min(int(dim), x.shape[1])
+  if keep > 0:
     z = (x - mean) @ proj
     spread, directions = np.linalg.eigh(z.T @ z / len(z))
-    proj = proj @ directions[:, ::-1][:, :int(dim)]
+    proj = proj @ directions[:, ::-1][:, :keep]
   return {"mean": mean.astype(np.float32), "proj": proj.astype(np.float32)}
 
 

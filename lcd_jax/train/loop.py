@@ -144,15 +144,16 @@ def train_and_evaluate(config, workdir: str, *, stop_at_step: int | None = None,
   def write_logs(log, wait: bool) -> None:
     nonlocal last
     while pending and (wait or all(x.is_ready() for x in jax.tree.leaves(pending[0][1]))):
-      at, metrics, seconds, images = pending.popleft()
-      last = {"step": at, **{k: float(v) for k, v in jax.device_get(metrics).items()},
-              "learning_rate": float(schedule(at - 1)), "images_per_s": images / max(seconds, 1e-9)}
-      if not np.isfinite(last["loss"]):
-        raise LcdError(f"loss became {last['loss']} at step {at}; lower --config.learning_rate "
-                       f"(now {config.learning_rate}) or check the data")
-      log.write(json.dumps(last) + "\n")
-      log.flush()
-      bar.set_postfix(loss=f"{last['loss']:.4g}")
+      with checkpoint.ctrl_c_deferred():  # a line taken from the queue is a line written
+        at, metrics, seconds, images = pending.popleft()
+        last = {"step": at, **{k: float(v) for k, v in jax.device_get(metrics).items()},
+                "learning_rate": float(schedule(at - 1)), "images_per_s": images / max(seconds, 1e-9)}
+        if not np.isfinite(last["loss"]):
+          raise LcdError(f"loss became {last['loss']} at step {at}; lower --config.learning_rate "
+                         f"(now {config.learning_rate}) or check the data")
+        log.write(json.dumps(last) + "\n")
+        log.flush()
+        bar.set_postfix(loss=f"{last['loss']:.4g}")
 
   with open(metrics_path, "a") as log:
     try:

@@ -356,7 +356,12 @@ def _mean_metrics(runs: list[dict]) -> dict:
 
 def select_score(module, params, config, data) -> float:
   """`config.select.metric` on the held-out selection data (the mean over its parts), for
-  `train/selection.py`: `config.select.data`, or else the tune slice."""
+  `train/selection.py`: `config.select.data`, or else the tune slice. Whitening maps are fitted
+  only after training, so a step is scored on the unwhitened descriptor (an unfitted map that
+  keeps `whiten_dims` would crop it)."""
+  if getattr(module, "whiten", "none") != "none":
+    module = module.clone(whiten="none")
+    params = {k: v for k, v in params.items() if not k.startswith(whitening.PREFIX)}
   model = Model(config=config, module=module, variables={"params": params})
   metric = str(config.select.metric)
   return float(np.mean([protocol.evaluate_similarity(_similarity(model, ds, config), ds)[metric]
