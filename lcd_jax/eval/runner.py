@@ -145,8 +145,8 @@ def staged_result(S_MxN: np.ndarray, dataset: Dataset, stages: Stages, *, exclud
   if stages.verify > 0:
     ok, skipped = geometry.usable(dataset.image_size)
     if ok:
-      cand, score, _ = geometry.rerank(Z, baselines_lib.query_images(dataset), dataset.frames, k=stages.verify, weight=stages.verify_weight,
-                                       progress=verbose, verifier=verifier)
+      cand, score, _ = geometry.rerank(Z, baselines_lib.query_images(dataset), dataset.frames, k=stages.verify,
+                                       weight=stages.verify_weight, progress=verbose, verifier=verifier)
       tol = (dataset.tolerance if tolerance is None else int(tolerance)) if in_seq else 0
       res = protocol.evaluate_candidates(cand, score, dataset.gt, in_sequence=in_seq, tolerance=tol)
       res.update(exclude=w or 0, tolerance=tol, candidates=cand, scores=score)

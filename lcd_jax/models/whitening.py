@@ -62,7 +62,7 @@ def fit(x_NxD: np.ndarray, pairs_Px2: np.ndarray, shrink: float = 1.0, dim: int 
   keep = min(int(dim), x.shape[1])
   if keep > 0:
     z = (x - mean) @ proj
-    spread, directions = np.linalg.eigh(z.T @ z / len(z))
+    _, directions = np.linalg.eigh(z.T @ z / len(z))   # ascending
     proj = proj @ directions[:, ::-1][:, :keep]
   return {"mean": mean.astype(np.float32), "proj": proj.astype(np.float32)}
 

@@ -359,7 +359,7 @@ def select_score(module, params, config, data) -> float:
   `train/selection.py`: `config.select.data`, or else the tune slice. Whitening maps are fitted
   only after training, so a step is scored on the unwhitened descriptor (an unfitted map that
   keeps `whiten_dims` would crop it)."""
-  if getattr(module, "whiten", "none") != "none":
+  if module.whiten != "none":
     module = module.clone(whiten="none")
     params = {k: v for k, v in params.items() if not k.startswith(whitening.PREFIX)}
   model = Model(config=config, module=module, variables={"params": params})
