@@ -23,6 +23,8 @@ Fields (all similarities are cosines of L2-normalised features, in [-1, 1]):
   mask, fill      none | motion | segmenter:WORKDIR; masked pixels filled with mean | inpaint
   motion.*        motion-mask knobs (ego-motion model, residual threshold, working scale, ...)
   geometric.*     ORB + RANSAC verification (enabled, required, n_features, ratio, ...)
+  shift_steps     mode sequence: each query also matched slid sideways by up to this many steps
+                  of shift_fraction of the width, less shift_penalty x its row's spread a step (0 = off)
 """
 
 import ml_collections

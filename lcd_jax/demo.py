@@ -30,7 +30,7 @@ from lcd_jax.train.loop import train_and_evaluate
 CONFIGS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
 EVAL_WORLD = "synthetic:frames=2000,seed=0"
 BASELINES = ("raw", "patchnorm", "hog")
-STAGES = runner.Stages(seq=15, verify=5)   # as the detector's default
+STAGES = runner.Stages(seq=15, verify=5, shift=2)   # as the detector's defaults
 
 
 def run_demo(workdir: str = "runs/demo", *, steps: int | None = None, train_spec: str | None = None,

@@ -12,7 +12,7 @@ def test_demo_writes_every_output(tmp_path):
   summary = run_demo(workdir, steps=3, train_spec="synthetic:frames=300,seed=1,blocks=2,loops=3,speed=0.5,size=32x64,exclude=20",
                      eval_spec="synthetic:frames=240,seed=0,blocks=2,loops=1,speed=0.5,size=32x64,exclude=20", baselines=("raw",), overrides={"model.input_size": (32, 64), "batch_size": 8})
   methods = [r["method"] for r in summary["rows"]]
-  assert methods[:3] == ["model", "model+seq15+geo5", "detector"] and "raw" in methods
+  assert methods[:3] == ["model", "model+shift2+seq15+geo5", "detector"] and "raw" in methods
   staged = summary["rows"][1]
   assert "32 pixels high" in staged["verify_skipped"]   # frames this small are not verified, and the row says so
   for name in ("eval.json", "eval_pr.png", "eval_similarity.png", "world_frames.png", "world_gt.png",

@@ -213,7 +213,7 @@ def test_add_equals_add_features_of_the_frames_encodings(encoder, mode, center, 
   got, want = [], []
   for i, f in enumerate(frames):
     got.append(a.add(f, t=10 * i))
-    want.append(b.add_features(*encoder.one(f), t=10 * i).detection)
+    want.append(b.add_features(*encoder.one(f), t=10 * i, shifted_low=b.shifted_descriptors(f)).detection)
     if i == 17:   # saving or reading the map in between sees every frame
       a.save(str(tmp_path / "a.npz"))
       assert len(a) == len(b) == 18 and a.n_keyframes == b.n_keyframes
@@ -443,17 +443,21 @@ def seq_world():
 
 
 def test_sequence_mode_equals_offline_sequence_and_verification(encoder, seq_world):
-  """The online default pipeline (row, sequence, top-k ORB re-rank) picks the same candidate
-  with the same score as `lcd eval --seq 5 --verify 3` on the same descriptors."""
+  """The online default pipeline (row, shift search, sequence, top-k ORB re-rank) picks the same
+  candidate with the same score as `lcd eval --shift 2 --seq 5 --verify 3` on the same descriptors."""
   from lcd_jax.detector.evaluate import process_sequence
   from lcd_jax.eval import runner
+  from lcd_jax.eval.baselines import query_images
   from lcd_jax.eval.sequence import expected_best
   cfg = {"mode": "sequence", "center": "none", "exclude": 20, "sequence": 5, "verify_top_k": 3, "threshold": -1e9,
-         "size_correction": False}
+         "size_correction": False, "shift_steps": 2}
   det = LoopDetector(cfg, encoder)
   online = process_sequence(det, seq_world.frames, progress=False)
   low, _ = encoder.many(seq_world.frames)
-  res, Z, skipped = runner.staged_result(low @ low.T, seq_world, runner.Stages(seq=5, verify=3, size_correction=False),
+  method = runner.Method("encoder", lambda ds: encoder.many(query_images(ds))[0] @ low.T)
+  S = runner.shift_searched(method, seq_world, low @ low.T, 2)
+  assert np.all(S >= low @ low.T - 1e-6) and np.mean(S > low @ low.T + 1e-6) > 0.1   # the shifts won somewhere
+  res, Z, skipped = runner.staged_result(S, seq_world, runner.Stages(seq=5, verify=3, size_correction=False),
                                          verbose=False)
   assert skipped is None and det.geometry_skipped is None
   ok = res["candidates"] >= 0
@@ -468,8 +472,8 @@ def test_sequence_mode_equals_offline_sequence_and_verification(encoder, seq_wor
   offsets = np.array([expected_best(z[np.isfinite(z)]) for z in Z[ok]])
   assert np.median(offsets) > 0.5
   np.testing.assert_allclose(corrected.raw_scores[ok], online.raw_scores[ok] - offsets, rtol=0, atol=1e-4)
-  # ... and equals the staged rows with the same correction (`lcd eval --seq --verify`, the default).
-  res_c, _, _ = runner.staged_result(low @ low.T, seq_world, runner.Stages(seq=5, verify=3), verbose=False)
+  # ... and equals the staged rows with the same correction (`lcd eval --shift --seq --verify`, the default).
+  res_c, _, _ = runner.staged_result(S, seq_world, runner.Stages(seq=5, verify=3), verbose=False)
   np.testing.assert_array_equal(corrected.raw_candidates, res_c["candidates"])
   np.testing.assert_allclose(corrected.raw_scores[ok], res_c["scores"][ok], rtol=0, atol=1e-4)
 
@@ -480,7 +484,7 @@ def test_detector_metrics_rank_every_query_and_report_the_operating_point(encode
   from lcd_jax.detector.evaluate import evaluate_result, metrics_row, process_sequence
   from lcd_jax.eval import protocol, runner
   det = LoopDetector({"mode": "sequence", "center": "none", "exclude": 20, "sequence": 5, "verify_top_k": 3,
-                      "threshold": 2.0, "size_correction": False}, encoder)
+                      "threshold": 2.0, "size_correction": False, "shift_steps": 0}, encoder)
   result = process_sequence(det, seq_world.frames, progress=False)
   m = evaluate_result(result, seq_world, exclude=20, curve=True)
   low, _ = encoder.many(seq_world.frames)

@@ -1,5 +1,5 @@
 """lcd eval --dataset SPEC [--workdir DIR] [--baselines raw,patchnorm,hog,seqslam,bow]
-[--exclude W] [--tolerance T] [--seq L] [--verify K] [--json OUT] [--timing-queries N]
+[--exclude W] [--tolerance T] [--seq L] [--verify K] [--shift K] [--json OUT] [--timing-queries N]
 
 Evaluates a trained model (--workdir) and/or classic baselines per PROTOCOL.md,
 prints a table and, with --json OUT, writes OUT plus OUT's stem + _pr.png
@@ -34,6 +34,10 @@ def add_arguments(p):
   p.add_argument("--verify", type=int, default=0, metavar="K",
                  help="also re-rank each query's top K candidates by ORB + RANSAC inliers (0 = off; "
                       "skipped, with the reason in the JSON, for frames under 48 pixels high)")
+  p.add_argument("--shift", type=int, default=0, metavar="K",
+                 help="also score every method with shift search: each query matched again slid sideways by up "
+                      "to K steps of 1/16 of the width each way, the best kept less a penalty (the detector's "
+                      "shift_steps; 0 = off)")
   p.add_argument("--no-size-correction", dest="size_correction", action="store_false",
                  help="staged rows: keep each query's scores as matched, without subtracting the expected "
                       "best of the frames it searched (the online detector's size_correction)")
@@ -73,9 +77,10 @@ def run(args) -> int:
   from lcd_jax.errors import require
   require(args.seq >= 1, f"--seq {args.seq}: the sequence length must be >= 1 (1 = off)")
   require(args.verify >= 0, f"--verify {args.verify}: the number of candidates must be >= 0 (0 = off)")
+  require(args.shift >= 0, f"--shift {args.shift}: the number of steps must be >= 0 (0 = off)")
   report = runner.evaluate(dataset, methods, exclude=args.exclude, tolerance=args.tolerance,
                            timing_queries=args.timing_queries or None,
-                           stages=runner.Stages(seq=args.seq, verify=args.verify,
+                           stages=runner.Stages(seq=args.seq, verify=args.verify, shift=args.shift,
                                                 size_correction=args.size_correction))
   print(runner.format_table(report.summary))
   if args.json:

@@ -22,6 +22,11 @@ def default_config() -> ml_collections.ConfigDict:
   c.verify_top_k = 5
   c.verify_weight = 2.0
   c.threshold = 2.5            # z-units; `lcd detect` uses the model's calibrated one (detector_calibration.json)
+  c.shift_steps = 2            # mode = sequence: each query is also matched slid sideways by up to this many
+                               # steps each way, the best kept less a penalty (eval/shifts.py; 0 = off): world 4
+                               # R@1 0.651 -> 0.760 with 15 queries, Nordland val within 0.005 (experiments/)
+  c.shift_fraction = 1 / 16    # of the image width per step
+  c.shift_penalty = 0.5        # per step, in units of the unshifted row's standard deviation
   c.size_correction = True     # minus the expected best of N unrelated candidates (the sequence row's spread x
                                # sqrt(2 ln N)), so a threshold fitted on short sequences holds on long ones
   c.alpha = 0.0                # Data(H): a key frame whose Data(H) similarity >= alpha opens its frame range

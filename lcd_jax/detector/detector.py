@@ -35,8 +35,8 @@ Timing of `add` (one frame, batch 1): the encoding is dispatched, then, while th
 encoder's program runs (on one core), the previous frame is stored and step 1's
 search is queued on the device behind the encoding, so it starts the moment the
 features exist; the features then come to the host for steps 2-5. Results equal
-`add_features(*encoder.one(frame))` (tested); the frame an `add` returns for is
-stored by the next call that touches the map.
+`add_features(*encoder.one(frame), shifted_low=detector.shifted_descriptors(frame))` (tested); the
+frame an `add` returns for is stored by the next call that touches the map.
 
 Descriptor scale. Our encoders' raw features share a large common component:
 the cosine of two unrelated world frames is ~0.98, so seed 001's thresholds
@@ -242,7 +242,7 @@ class LoopDetector:
     # The first-stage search is queued behind the encoding, before the features come to the host.
     started = self._start_search(low_d, high_d, len(self) - self.params.exclude)
     low, high = to_host(low_d, high_d)
-    return self._add(low[0], high[0], t, image, started, defer=True).detection
+    return self._add(low[0], high[0], t, image, started, defer=True, shifted_low=self.shifted_descriptors(image)).detection
 
   def insert(self, image, t: int | None = None) -> None:
     """Adds a frame to the map without querying (e.g. the database traversal)."""
@@ -256,21 +256,22 @@ class LoopDetector:
     self._flush()
     image = self.prepare_frame(np.asarray(image))
     low, high = self.encoder.one(image)
-    return self.query_features(low, high, image=image).detection
+    return self.query_features(low, high, image=image, shifted_low=self.shifted_descriptors(image)).detection
 
   # ------------------------------------------------------------------ feature-level API (batch helpers, sweeps)
 
-  def add_features(self, low, high, t: int | None = None, image=None) -> Lookup:
-    """`add` for precomputed (already masked) raw encoder features."""
+  def add_features(self, low, high, t: int | None = None, image=None, shifted_low=None) -> Lookup:
+    """`add` for precomputed (already masked) raw encoder features; shifted_low: the frame's
+    `encoder.shifted` descriptors for shift search (None: the frame is matched unshifted only)."""
     self._flush()
-    return self._add(low, high, t, image, None)
+    return self._add(low, high, t, image, None, shifted_low=shifted_low)
 
-  def query_features(self, low, high, image=None, query_t: int | None = None) -> Lookup:
-    """`query` for precomputed raw encoder features."""
+  def query_features(self, low, high, image=None, query_t: int | None = None, shifted_low=None) -> Lookup:
+    """`query` for precomputed raw encoder features (shifted_low as in `add_features`)."""
     self._flush()
     return self._query(low, high, max_frame=len(self) - 1,
                        query_t=self._state.n_queries if query_t is None else int(query_t), image=image,
-                       in_sequence=False)
+                       in_sequence=False, shifted_low=shifted_low)
 
   def insert_features(self, low, high, t: int | None = None, image=None, keyframe: bool | None = None) -> None:
     """Appends a frame (raw encoder features) to Data(L), and to Data(H) when it is a key frame.
@@ -290,11 +291,15 @@ class LoopDetector:
 
   # ------------------------------------------------------------------ internals
 
-  def _add(self, low, high, t, image, started, defer: bool = False) -> Lookup:
+  def shifted_descriptors(self, image) -> np.ndarray | None:
+    """(K, D) raw descriptors of a prepared frame slid sideways, for shift search (None when it is off)."""
+    return self.encoder.shifted(image, self.params.shift) if self.params.shift.steps else None
+
+  def _add(self, low, high, t, image, started, defer: bool = False, shifted_low=None) -> Lookup:
     n = len(self)
     frame = self._checked_frame(low, high, t, image)
     found = self._query(frame[0], frame[1], max_frame=n - self.params.exclude, query_t=frame[2], image=image,
-                        started=started)
+                        started=started, shifted_low=shifted_low)
     if defer:
       self._deferred = frame
     else:
@@ -312,7 +317,8 @@ class LoopDetector:
     require(last is None or t > last, f"LoopDetector: frame id t={t} must increase (last was {last})")
     return low, high, t, (None if not self.params.geometric or image is None else np.asarray(image, np.uint8))
 
-  def _query(self, low, high, *, max_frame: int, query_t: int, image, started=None, in_sequence: bool = True) -> Lookup:
+  def _query(self, low, high, *, max_frame: int, query_t: int, image, started=None, in_sequence: bool = True,
+             shifted_low=None) -> Lookup:
     p, s = self.params, self._state
     first_stage = None
     if p.mode != "sequence" and max_frame >= 0 and s.n_frames:
@@ -320,7 +326,8 @@ class LoopDetector:
         self._update(det_state.finish_warmup(p, s))
       first_stage = started() if started is not None else self._search_first_stage(low, high, max_frame)
     state, found = det_state.query(p, self._state, low, high, max_frame=max_frame, query_t=query_t, image=image,
-                                   in_sequence=in_sequence, first_stage=first_stage, orb=self._orb)
+                                   in_sequence=in_sequence, first_stage=first_stage, orb=self._orb,
+                                   shifted_low=shifted_low)
     if found.verify_skipped is not None:
       self.geometry_skipped = found.verify_skipped
     self._update(state)
@@ -375,6 +382,8 @@ class LoopDetector:
     config_overrides: e.g. {"alpha": 0.85} to change thresholds on resume."""
     header, arrays = mapstore.read_map(path)
     config = ml_collections.ConfigDict(header["config"])
+    if "shift_steps" not in config:   # a map saved before shift search: its threshold was fitted without it
+      config.shift_steps = 0
     if config_overrides:
       config = apply_overrides(config, config_overrides)
     encoder = model if isinstance(model, FeatureEncoder) else FeatureEncoder(model)

@@ -11,6 +11,7 @@ from lcd_jax import api
 from lcd_jax.batching import batched
 from lcd_jax.data import images as image_io
 from lcd_jax.errors import LcdError, require
+from lcd_jax.eval import shifts
 from lcd_jax.index import to_host
 
 
@@ -75,3 +76,23 @@ class FeatureEncoder:
     images = image_io.resize(np.asarray(images_NxHxW, np.uint8), self.input_size)
     out = batched(self._fn, images, batch_size, what="frames")
     return np.asarray(out["low"], np.float32), np.asarray(out["high"], np.float32)
+
+  def shifted(self, image_HxW: np.ndarray, params: shifts.ShiftParams) -> np.ndarray | None:
+    """(K, D_low) descriptors of one frame slid sideways by each of `params.offsets` (None when off)."""
+    image = np.asarray(image_HxW, np.uint8)
+    offsets = params.offsets(image.shape[1])
+    if not offsets:
+      return None
+    x = image_io.resize(np.stack([shifts.shift_images(image, px) for _, px in offsets]), self.input_size)
+    low, = to_host(self._fn(x)["low"])   # one batch of K frames: compiled once
+    return np.array(low, np.float32)
+
+  def many_shifted(self, images_NxHxW: np.ndarray, params: shifts.ShiftParams,
+                   batch_size: int = 128) -> np.ndarray | None:
+    """(N, K, D_low) descriptors of each frame slid sideways by each of `params.offsets` (None when off)."""
+    images = np.asarray(images_NxHxW, np.uint8)
+    offsets = params.offsets(images.shape[2])
+    if not offsets:
+      return None
+    lows = [self.many(shifts.shift_images(images, px), batch_size)[0] for _, px in offsets]
+    return np.stack(lows, axis=1)

@@ -45,6 +45,10 @@ class Features:
   images: np.ndarray | None   # (N, H, W) masked frames (kept only for geometric verification)
   low: np.ndarray
   high: np.ndarray
+  shifted_low: np.ndarray | None = None   # (N, K, D) the frames slid sideways (shift search), None when off
+
+  def shifted(self, i: int) -> np.ndarray | None:
+    return None if self.shifted_low is None else self.shifted_low[i]
 
 
 def calibration_frames(model, spec: str = "train", n: int = 512) -> np.ndarray | None:
@@ -70,7 +74,8 @@ def encode_frames(detector, frames: np.ndarray, *, keep_images: bool | None = No
   masked, _ = masking.apply_masking(frames, detector.masker, detector.config.fill, progress=progress)
   low, high = detector.encoder.many(masked)
   keep = detector.config.geometric.enabled if keep_images is None else keep_images
-  return Features(masked if keep else None, low, high)
+  shifted = detector.encoder.many_shifted(masked, detector.params.shift) if detector.params.shift.steps else None
+  return Features(masked if keep else None, low, high, shifted)
 
 
 def process_sequence(detector, frames=None, queries=None, *, features: Features | None = None,
@@ -127,7 +132,8 @@ def process_sequence(detector, frames=None, queries=None, *, features: Features 
         detector.insert_features(features.low[i], features.high[i], t=i, image=image_of(features, i))
       else:
         t0 = time.perf_counter()
-        lk = detector.add_features(features.low[i], features.high[i], t=i, image=image_of(features, i))
+        lk = detector.add_features(features.low[i], features.high[i], t=i, image=image_of(features, i),
+                                   shifted_low=features.shifted(i))
         times.append(time.perf_counter() - t0)
         record(i, lk)
       bar.update(1)
@@ -139,7 +145,8 @@ def process_sequence(detector, frames=None, queries=None, *, features: Features 
           lk = _online_query(detector, queries[i], i)
         else:
           lk = detector.query_features(query_features.low[i], query_features.high[i],
-                                       image=image_of(query_features, i), query_t=i)
+                                       image=image_of(query_features, i), query_t=i,
+                                       shifted_low=query_features.shifted(i))
         times.append(time.perf_counter() - t0)
         record(i, lk)
         bar.update(1)
@@ -152,13 +159,13 @@ def process_sequence(detector, frames=None, queries=None, *, features: Features 
 def _online_add(detector, image, t):
   image = detector.prepare_frame(np.asarray(image))
   low, high = detector.encoder.one(image)
-  return detector.add_features(low, high, t, image=image)
+  return detector.add_features(low, high, t, image=image, shifted_low=detector.shifted_descriptors(image))
 
 
 def _online_query(detector, image, t):
   image = detector.prepare_frame(np.asarray(image))
   low, high = detector.encoder.one(image)
-  return detector.query_features(low, high, image=image, query_t=t)
+  return detector.query_features(low, high, image=image, query_t=t, shifted_low=detector.shifted_descriptors(image))
 
 
 def resume_stream(detector, dataset, *, progress: bool = True) -> list[tuple]:

@@ -26,7 +26,8 @@ import dataclasses
 import numpy as np
 
 from lcd_jax import geometry
-from lcd_jax.eval import sequence
+from lcd_jax.eval import sequence, shifts
+from lcd_jax.errors import require
 from lcd_jax.index import dequantize, quantize
 
 MODES = ("sequence", "two_tier", "single")
@@ -105,18 +106,21 @@ class DetectorParams:
   high_dtype: str                      # how Data(H) rows are stored (the exact index's dtype; else float32)
   geometry: geometry.GeometricParams
   sequence_params: sequence.SequenceParams
+  shift: shifts.ShiftParams            # mode = sequence: shift search of each query (steps 0 = off)
 
   @classmethod
   def of(cls, c) -> "DetectorParams":
-    names = [f.name for f in dataclasses.fields(cls)
-             if f.name not in ("geometric", "geometric_required", "high_dtype", "geometry", "sequence_params")]
+    derived = ("geometric", "geometric_required", "high_dtype", "geometry", "sequence_params", "shift")
+    names = [f.name for f in dataclasses.fields(cls) if f.name not in derived]
     cast = {f.name: f.type for f in dataclasses.fields(cls)}
     kinds = {"str": str, "float": float, "int": int, "bool": bool}
     values = {k: kinds[cast[k]](c[k]) for k in names}
     return cls(**values, geometric=bool(c.geometric.enabled), geometric_required=bool(c.geometric.required),
                high_dtype=str(c.data_h_dtype) if c.index == "exact" else "float32",
                geometry=geometry.GeometricParams.of(c.geometric),
-               sequence_params=sequence.SequenceParams(length=int(c.sequence)))
+               sequence_params=sequence.SequenceParams(length=int(c.sequence)),
+               shift=shifts.ShiftParams(steps=int(c.shift_steps) if c.mode == "sequence" else 0,
+                                        step_fraction=float(c.shift_fraction), penalty=float(c.shift_penalty)))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -291,19 +295,21 @@ def keyframes_by(state: DetectorState, max_frame: int) -> int:
 
 
 def query(params: DetectorParams, state: DetectorState, low, high, *, max_frame: int, query_t: int, image=None,
-          in_sequence: bool = True, first_stage=None, orb: OrbCache | None = None) -> tuple[DetectorState, Lookup]:
+          in_sequence: bool = True, first_stage=None, orb: OrbCache | None = None,
+          shifted_low=None) -> tuple[DetectorState, Lookup]:
   """Looks a frame (raw features) up among the frames with index <= max_frame, without storing it.
 
   first_stage: the first search's (scores (1, k), ids (1, k)), already run by the caller's index
   (Data(H) in two_tier mode, Data(L) in single); None = searched here. orb: ORB features of stored
-  frames (made here when None)."""
+  frames (made here when None). shifted_low: (K, D) raw descriptors of the frame slid sideways, in
+  the order of `params.shift.offsets` (mode = sequence; None = no shift search)."""
   q = state.n_queries
   state = dataclasses.replace(state, n_queries=q + 1)
   if state.pending and max_frame >= 0:   # a query needs the map: the warm-up ends here
     state = finish_warmup(params, state)
   if params.mode == "sequence":
     return _sequence_query(params, state, low, high, max_frame=max_frame, query_t=query_t, image=image,
-                           in_sequence=in_sequence, orb=orb or OrbCache(params.geometry))
+                           in_sequence=in_sequence, orb=orb or OrbCache(params.geometry), shifted_low=shifted_low)
   match, score, n_ranges = -1, -np.inf, 0
   if max_frame >= 0 and state.low.n:
     low, high = centred(params, state, low, high)
@@ -383,7 +389,7 @@ def _unverifiable(params, state, image, match: int | None = None) -> str | None:
 
 
 def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, image, in_sequence: bool,
-                    orb: OrbCache) -> tuple[DetectorState, Lookup]:
+                    orb: OrbCache, shifted_low=None) -> tuple[DetectorState, Lookup]:
   """mode = sequence: the Data(L) row over every allowed frame, standardised, sequence-matched over
   the last `sequence` queries, size-corrected; its top candidates verified. Candidates that could
   not reach the threshold even with every feature an inlier are not verified (their score stays the
@@ -392,6 +398,8 @@ def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, i
   if n_ok:
     low, _ = centred(params, state, low, high)
     row = np.einsum("nd,d->n", state.low.view[:n_ok], low)   # numpy's loop, not BLAS (see query)
+    if shifted_low is not None and len(shifted_low):
+      row = _shift_searched(params, state, row, shifted_low, high, n_ok)
   else:
     row = np.zeros(0, np.float32)
   key = "history" if in_sequence else "query_history"
@@ -431,11 +439,21 @@ def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, i
                        verify_skipped=skipped)
 
 
+def _shift_searched(params, state, row_N, shifted_low_KxD, high, n_ok: int) -> np.ndarray:
+  """The Data(L) row after shift search (eval/shifts.py), from the frame's shifted raw descriptors."""
+  steps = params.shift.step_counts
+  require(len(shifted_low_KxD) == len(steps), f"shift search: {len(shifted_low_KxD)} shifted descriptors given, "
+                                               f"the detector's shift_steps={params.shift.steps} needs {len(steps)}")
+  lows = np.stack([centred(params, state, z, high)[0] for z in np.asarray(shifted_low_KxD, np.float32)])
+  rows = np.einsum("nd,kd->kn", state.low.view[:n_ok], lows)
+  return shifts.combine(row_N[None], [(k, r[None]) for k, r in zip(steps, rows)], params.shift.penalty)[0]
+
+
 def add(params: DetectorParams, state: DetectorState, low, high, t: int | None = None, image=None, *,
-        first_stage=None, orb: OrbCache | None = None) -> tuple[DetectorState, Lookup]:
+        first_stage=None, orb: OrbCache | None = None, shifted_low=None) -> tuple[DetectorState, Lookup]:
   """One frame of an in-sequence stream: query the frames older than the exclusion window, then insert it."""
   n = state.n_frames
   t = n if t is None else int(t)
   state, found = query(params, state, low, high, max_frame=n - params.exclude, query_t=t, image=image,
-                       first_stage=first_stage, orb=orb)
+                       first_stage=first_stage, orb=orb, shifted_low=shifted_low)
   return insert(params, state, low, high, t, image), found

@@ -41,6 +41,9 @@ def run_sweep(model, dataset, config, points: list[dict], *, exclude: int | None
     for k, v in point.items():
       _set(point_config, k, v)
     det = LoopDetector(point_config, base.encoder, masker=base.masker)
+    require(det.params.shift == base.params.shift,
+            f"sweep point {point}: the frames are encoded once, with the base config's shift search "
+            f"(mode, shift_steps, shift_fraction); vary them in separate sweeps")
     if base.center is not None:
       det.set_center(*base.center)
     r = process_sequence(det, features=feats, query_features=qfeats, progress=False)

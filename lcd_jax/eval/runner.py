@@ -19,7 +19,7 @@ from lcd_jax import geometry, io_utils
 from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
 from lcd_jax.errors import require
 from lcd_jax.eval import baselines as baselines_lib
-from lcd_jax.eval import protocol, sequence
+from lcd_jax.eval import protocol, sequence, shifts
 
 DEFAULT_TIMING_QUERIES = 200
 PLOT_MAX_SIDE = 800  # similarity matrices are kept for plots at most this many pixels a side
@@ -112,20 +112,38 @@ class EvalReport:
 
 @dataclasses.dataclass(frozen=True)
 class Stages:
-  """What runs after a method's similarity: sequence matching (length > 1), each query's scores
-  corrected for the number of frames it searched (`sequence.size_corrected_rows`, as the online
-  detector does), and geometric re-ranking of each query's top `verify` candidates (0 = off)."""
+  """What runs after a method's similarity: shift search (`shift` steps each way, eval/shifts.py; 0 =
+  off), sequence matching (length > 1), each query's scores corrected for the number of frames it
+  searched (`sequence.size_corrected_rows`, as the online detector does), and geometric re-ranking
+  of each query's top `verify` candidates (0 = off)."""
   seq: int = 1
   verify: int = 0
   verify_weight: float = 2.0
   size_correction: bool = True
+  shift: int = 0
 
   @property
   def active(self) -> bool:
-    return self.seq > 1 or self.verify > 0
+    return self.seq > 1 or self.verify > 0 or self.shift > 0
 
   def suffix(self) -> str:
-    return (f"+seq{self.seq}" if self.seq > 1 else "") + (f"+geo{self.verify}" if self.verify > 0 else "")
+    return ((f"+shift{self.shift}" if self.shift > 0 else "") + (f"+seq{self.seq}" if self.seq > 1 else "")
+            + (f"+geo{self.verify}" if self.verify > 0 else ""))
+
+
+def shift_searched(method: Method, dataset: Dataset, S_MxN: np.ndarray, steps: int,
+                   exclude: int | None = None) -> np.ndarray:
+  """S after shift search (eval/shifts.py): the method's similarity of each shifted copy of the
+  queries with the unchanged database, combined with S."""
+  params = shifts.ShiftParams(steps=steps)
+  images = baselines_lib.query_images(dataset)
+  allowed = None
+  if dataset.protocol == IN_SEQUENCE:
+    allowed = sequence.allowed_mask(*np.shape(S_MxN), protocol.effective_exclude(dataset, exclude))
+  # A generator: one shifted matrix exists at a time.
+  shifted = ((k, method.similarity(dataclasses.replace(dataset, queries=shifts.shift_images(images, px))))
+             for k, px in params.offsets(images.shape[2]))
+  return shifts.combine(S_MxN, shifted, params.penalty, allowed)
 
 
 def staged_result(S_MxN: np.ndarray, dataset: Dataset, stages: Stages, *, exclude: int | None = None,
@@ -206,6 +224,8 @@ def evaluate(dataset: Dataset, methods: dict, *, exclude: int | None = None, tol
       t0 = time.perf_counter()
       if verifier is None and own.verify > 0:
         verifier = geometry.Verifier(baselines_lib.query_images(dataset), dataset.frames)
+      if own.shift > 0:
+        S = shift_searched(method, dataset, S, own.shift, exclude)
       res, Z, skipped = staged_result(S, dataset, own, exclude=exclude, tolerance=tolerance, verbose=verbose,
                                       verifier=verifier)
       if verbose:
