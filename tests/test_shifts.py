@@ -69,6 +69,9 @@ def test_shift_search_finds_a_place_seen_with_another_heading():
   ds = Dataset(name="shifted", protocol=CROSS_TRAVERSAL, frames=db, queries=queries, gt=gt, ordered=False)
   S = similarity(ds)
   S_shift = runner.shift_searched(method, ds, S, 2)
+  # A method that describes its database once (`against`) gets the same matrix.
+  against = dataclasses.replace(method, against=lambda d: lambda q: _pixels(q) @ _pixels(d.frames).T)
+  np.testing.assert_array_equal(runner.shift_searched(against, ds, S, 2), S_shift)
   truth = gt.argmax(1)
   assert np.mean(S.argmax(1) == truth) < 0.5
   assert np.all(S_shift.argmax(1) == truth)

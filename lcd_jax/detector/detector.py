@@ -242,7 +242,8 @@ class LoopDetector:
     # The first-stage search is queued behind the encoding, before the features come to the host.
     started = self._start_search(low_d, high_d, len(self) - self.params.exclude)
     low, high = to_host(low_d, high_d)
-    return self._add(low[0], high[0], t, image, started, defer=True, shifted_low=self.shifted_descriptors(image)).detection
+    shifted = self.shifted_descriptors(image)
+    return self._add(low[0], high[0], t, image, started, defer=True, shifted_low=shifted).detection
 
   def insert(self, image, t: int | None = None) -> None:
     """Adds a frame to the map without querying (e.g. the database traversal)."""
@@ -293,7 +294,7 @@ class LoopDetector:
 
   def shifted_descriptors(self, image) -> np.ndarray | None:
     """(K, D) raw descriptors of a prepared frame slid sideways, for shift search (None when it is off)."""
-    return self.encoder.shifted(image, self.params.shift) if self.params.shift.steps else None
+    return self.encoder.shifted(image, self.params.shift)
 
   def _add(self, low, high, t, image, started, defer: bool = False, shifted_low=None) -> Lookup:
     n = len(self)

@@ -74,8 +74,7 @@ def encode_frames(detector, frames: np.ndarray, *, keep_images: bool | None = No
   masked, _ = masking.apply_masking(frames, detector.masker, detector.config.fill, progress=progress)
   low, high = detector.encoder.many(masked)
   keep = detector.config.geometric.enabled if keep_images is None else keep_images
-  shifted = detector.encoder.many_shifted(masked, detector.params.shift) if detector.params.shift.steps else None
-  return Features(masked if keep else None, low, high, shifted)
+  return Features(masked if keep else None, low, high, detector.encoder.many_shifted(masked, detector.params.shift))
 
 
 def process_sequence(detector, frames=None, queries=None, *, features: Features | None = None,

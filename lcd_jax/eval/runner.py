@@ -33,6 +33,9 @@ class Method:
   # descriptor + search; None when the method cannot be timed per query.
   query_timer: Callable[[Dataset], Callable[[int], object]] | None = None
   sequential: bool = False   # already matches sequences (SeqSLAM): `Stages.seq` is not applied again
+  # against(dataset) describes the database once and returns images -> S of those query images
+  # (shift search's shifted copies); None: `similarity` of a dataset with those queries.
+  against: Callable[[Dataset], Callable[[np.ndarray], np.ndarray]] | None = None
 
 
 def baseline_method(name: str, **kwargs) -> Method:
@@ -48,6 +51,10 @@ def model_method(model, name: str = "model", batch_size: int = 256) -> Method:
     z_q = z_db if ds.queries is None else model.describe(ds.queries, batch_size=batch_size)
     return np.asarray(model.similarity(z_q, z_db), np.float32)
 
+  def against(ds: Dataset):
+    z_db = model.describe(ds.frames, batch_size=batch_size)
+    return lambda images: np.asarray(model.similarity(model.describe(images, batch_size=batch_size), z_db), np.float32)
+
   def query_timer(ds: Dataset):
     z_db = model.describe(ds.frames, batch_size=batch_size)
     images = baselines_lib.query_images(ds)
@@ -57,7 +64,7 @@ def model_method(model, name: str = "model", batch_size: int = 256) -> Method:
       return np.asarray(model.similarity(z, z_db))[0].argmax()
     return step
 
-  return Method(name, similarity, query_timer)
+  return Method(name, similarity, query_timer, against=against)
 
 
 def as_method(name: str, m) -> Method:
@@ -140,9 +147,12 @@ def shift_searched(method: Method, dataset: Dataset, S_MxN: np.ndarray, steps: i
   allowed = None
   if dataset.protocol == IN_SEQUENCE:
     allowed = sequence.allowed_mask(*np.shape(S_MxN), protocol.effective_exclude(dataset, exclude))
+  def with_queries(q):
+    return method.similarity(dataclasses.replace(dataset, queries=q))
+
+  of_queries = method.against(dataset) if method.against is not None else with_queries
   # A generator: one shifted matrix exists at a time.
-  shifted = ((k, method.similarity(dataclasses.replace(dataset, queries=shifts.shift_images(images, px))))
-             for k, px in params.offsets(images.shape[2]))
+  shifted = ((k, of_queries(shifts.shift_images(images, px))) for k, px in params.offsets(images.shape[2]))
   return shifts.combine(S_MxN, shifted, params.penalty, allowed)
 
 

@@ -27,7 +27,8 @@ class ShiftParams:
 
   def __post_init__(self):
     require(int(self.steps) >= 0, f"shift_steps must be >= 0 (0 = off), got {self.steps}")
-    require(0.0 < float(self.step_fraction) < 0.5, f"shift_fraction must be in (0, 0.5) of the width, got {self.step_fraction}")
+    require(0.0 < float(self.step_fraction) < 0.5,
+            f"shift_fraction must be in (0, 0.5) of the width, got {self.step_fraction}")
     require(float(self.penalty) >= 0.0, f"shift_penalty must be >= 0, got {self.penalty}")
 
   @property
