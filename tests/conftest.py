@@ -73,11 +73,13 @@ def tiny_nordland(path, n=40, seed=0):
 
 @pytest.fixture(scope="session", autouse=True)
 def shared_compilation_cache(tmp_path_factory):
-  """One XLA compilation cache for the whole run (both xdist workers): the many tiny trainings
-  compile the same programs, and a cache hit skips the compile."""
+  """One XLA compilation cache for the whole run (both xdist workers and the processes tests start):
+  the many tiny trainings compile the same programs, and a cache hit skips the compile."""
   import jax
   base = tmp_path_factory.getbasetemp()
   root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-  jax.config.update("jax_compilation_cache_dir", str(root / "xla_cache"))
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = str(root / "xla_cache")   # inherited by subprocesses
+  os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
+  jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
   yield

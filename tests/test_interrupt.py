@@ -34,12 +34,6 @@ OVERRIDES = {
 }
 
 
-def _cache_env(tmp_path) -> dict:
-  """The three runs share one XLA compilation cache: the second and third load the first's programs."""
-  return {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla_cache"),
-          "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.2"}
-
-
 def _train_command(workdir: str) -> list[str]:
   return ([sys.executable, "-m", "lcd_jax.cli", "train", "--config", os.path.join(REPO, "configs", "siamese.py"),
            "--workdir", workdir] + [f"--config.{k}={v}" for k, v in OVERRIDES.items()])
@@ -75,9 +69,9 @@ def test_sigint_then_resume_is_bit_equal_to_an_uninterrupted_run(tmp_path):
   from lcd_jax import ops
   assert ops.backend("auto", ((2,), (4,)), (96, 96)) is ops.cpu
   full, split = str(tmp_path / "full"), str(tmp_path / "split")
-  env = _cache_env(tmp_path)
-  subprocess.run(_train_command(full), cwd=REPO, env=env, check=True, capture_output=True, timeout=300)
-  proc = subprocess.Popen(_train_command(split), cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+  # The three runs share the session's XLA cache (conftest): the second and third load the first's programs.
+  subprocess.run(_train_command(full), cwd=REPO, check=True, capture_output=True, timeout=300)
+  proc = subprocess.Popen(_train_command(split), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                           text=True)
   # The bar, not metrics.jsonl (written lazily), says where the run is: Ctrl-C at step 5 or soon after.
   progress = _Progress(proc)
@@ -94,7 +88,7 @@ def test_sigint_then_resume_is_bit_equal_to_an_uninterrupted_run(tmp_path):
   assert proc.returncode == 130 and "interrupted" in progress.text, progress.text[-2000:]
   stopped = checkpoint.latest_step(split)
   assert 5 <= stopped < 60     # Ctrl-C checkpoints the step it reached
-  subprocess.run(_train_command(split), cwd=REPO, env=env, check=True, capture_output=True, timeout=300)
+  subprocess.run(_train_command(split), cwd=REPO, check=True, capture_output=True, timeout=300)
   assert checkpoint.latest_step(split) == 60
   a, b = lcd_jax.load(full).variables, lcd_jax.load(split).variables
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
