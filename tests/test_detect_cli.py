@@ -126,6 +126,23 @@ def test_detect_default_pipeline_threshold_and_its_source(workdir, tmp_path, cap
   assert row["n_declared"] < 240 - FIRST_SEQUENCE_QUERY
 
 
+def test_detect_says_so_when_no_loop_reaches_the_threshold(workdir, tmp_path, capsys):
+  out = str(tmp_path / "loops.csv")
+  capsys.readouterr()
+  assert main(["detect", "--workdir", workdir, "--dataset", WORLD, "--out", out, "--threshold", "50",
+               "--no-progress"]) == 0
+  err = capsys.readouterr().err
+  assert "no loop reached the threshold 50 (given); the best candidate scored" in err, err
+  assert "--config.sequence=5" in err                # the default 15-query sequence gets the key-frame hint
+  assert open(out).read().strip() == "query,match,score,verified"
+  assert main(["detect", "--workdir", workdir, "--dataset", WORLD, "--out", out, "--mode", "two_tier",
+               "--consistency", "1000", "--no-progress"]) == 0    # no streak of 1000 in 240 frames
+  assert "with consistency 1000); the best candidate scored" in capsys.readouterr().err
+  assert main(["detect", "--workdir", workdir, "--dataset", WORLD, "--out", out, "--threshold", "-100",
+               "--no-progress"]) == 0
+  assert "no loop reached" not in capsys.readouterr().err
+
+
 def test_detect_matches_single_frames_on_unordered_data(workdir, tmp_path, capsys):
   """ordered=0: no sequence matching (every query from frame 20, the window, reports its best match),
   and the JSON says why; the same frames in order use the default trajectories (from FIRST_SEQUENCE_QUERY on)."""

@@ -22,6 +22,8 @@ import json
 import os
 import sys
 
+import numpy as np
+
 from lcd_jax.errors import require
 from lcd_jax.eval import protocol, sequence
 
@@ -183,6 +185,8 @@ def run(args) -> int:
     rows = [(i, r.candidates[i], r.scores[i], r.verified[i]) for i in range(len(r.candidates)) if r.candidates[i] >= 0]
     if dataset.gt is not None:
       metrics = evaluate_result(r, dataset, exclude=int(det.config.exclude))
+    if not rows:
+      _note_no_loop(det, r, threshold_source)
   else:
     rows = resume_stream(det, dataset, progress=progress)
     if args.json_path:
@@ -210,6 +214,26 @@ def run(args) -> int:
       summary.update({k: metrics[k] for k in ("r_at_1", "r_at_100p", "ap", "accuracy", "ms_per_query")})
   print(json.dumps(summary))
   return 0
+
+
+def _note_no_loop(det, result, threshold_source: str) -> None:
+  """Says so when no candidate reached the gate, with the best score, so a silent empty CSV
+  does not pass for a place without loops."""
+  finite = result.raw_scores[np.isfinite(result.raw_scores)]
+  if len(finite) == 0:
+    return
+  best = f"the best candidate scored {float(finite.max()):.3g}"
+  if str(det.config.mode) != "sequence":
+    print(f"lcd detect: note: no loop passed gamma {float(det.config.gamma):.3g} (with consistency "
+          f"{int(det.config.consistency)}); {best}: pass a lower --gamma to see more", file=sys.stderr)
+    return
+  hint = ""
+  if int(det.config.sequence) > 5:
+    # A threshold fitted on video-rate training frames is too strict for frames far apart
+    # (experiments/2026-12-22_verification_and_sequence_length.md).
+    hint = "; for key frames far apart try --config.sequence=5"
+  print(f"lcd detect: note: no loop reached the threshold {float(det.config.threshold):.3g} ({threshold_source}); "
+        f"{best}: pass a lower --threshold to see more{hint}", file=sys.stderr)
 
 
 def _run_sweep(args, model, dataset, config, progress) -> int:
