@@ -79,20 +79,15 @@ class FeatureEncoder:
 
   def shifted(self, image_HxW: np.ndarray, params: shifts.ShiftParams) -> np.ndarray | None:
     """(K, D_low) descriptors of one frame slid sideways by each of `params.offsets` (None when off)."""
-    image = np.asarray(image_HxW, np.uint8)
-    offsets = params.offsets(image.shape[1])
-    if not offsets:
+    copies = [x for _, x in shifts.shifted_copies(np.asarray(image_HxW, np.uint8), params)]
+    if not copies:
       return None
-    x = image_io.resize(np.stack([shifts.shift_images(image, px) for _, px in offsets]), self.input_size)
+    x = image_io.resize(np.stack(copies), self.input_size)
     low, = to_host(self._fn(x)["low"])   # one batch of K frames: compiled once
     return np.array(low, np.float32)
 
   def many_shifted(self, images_NxHxW: np.ndarray, params: shifts.ShiftParams,
                    batch_size: int = 128) -> np.ndarray | None:
     """(N, K, D_low) descriptors of each frame slid sideways by each of `params.offsets` (None when off)."""
-    images = np.asarray(images_NxHxW, np.uint8)
-    offsets = params.offsets(images.shape[2])
-    if not offsets:
-      return None
-    lows = [self.many(shifts.shift_images(images, px), batch_size)[0] for _, px in offsets]
-    return np.stack(lows, axis=1)
+    lows = [self.many(x, batch_size)[0] for _, x in shifts.shifted_copies(np.asarray(images_NxHxW, np.uint8), params)]
+    return np.stack(lows, axis=1) if lows else None

@@ -26,8 +26,8 @@ import dataclasses
 import numpy as np
 
 from lcd_jax import geometry
-from lcd_jax.eval import sequence, shifts
 from lcd_jax.errors import require
+from lcd_jax.eval import sequence, shifts
 from lcd_jax.index import dequantize, quantize
 
 MODES = ("sequence", "two_tier", "single")

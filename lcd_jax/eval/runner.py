@@ -152,7 +152,7 @@ def shift_searched(method: Method, dataset: Dataset, S_MxN: np.ndarray, steps: i
 
   of_queries = method.against(dataset) if method.against is not None else with_queries
   # A generator: one shifted matrix exists at a time.
-  shifted = ((k, of_queries(shifts.shift_images(images, px))) for k, px in params.offsets(images.shape[2]))
+  shifted = ((k, of_queries(x)) for k, x in shifts.shifted_copies(images, params))
   return shifts.combine(S_MxN, shifted, params.penalty, allowed)
 
 

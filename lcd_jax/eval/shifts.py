@@ -60,6 +60,13 @@ def shift_images(images_NxHxW: np.ndarray, pixels: int) -> np.ndarray:
   return out
 
 
+def shifted_copies(images_NxHxW: np.ndarray, params: ShiftParams):
+  """(steps, the images moved by that shift) for every offset of `params`, made one at a time
+  (empty when shift search is off)."""
+  for steps, px in params.offsets(np.shape(images_NxHxW)[-1]):
+    yield steps, shift_images(images_NxHxW, px)
+
+
 def row_spread(S_MxN: np.ndarray, allowed_MxN: np.ndarray | None = None) -> np.ndarray:
   """(M, 1) standard deviation of each row over its allowed, finite entries (0 where none)."""
   S = np.array(S_MxN, np.float64)
