@@ -1,11 +1,16 @@
-"""The online loop detector (seed 001's two-tier pipeline); the defaults live in
-`lcd_jax/detector/config.py` so that an installed package has them too.
+"""The online loop detector; the defaults live in `lcd_jax/detector/config.py` so that an
+installed package has them too.
 
 lcd detect --workdir runs/ae --dataset synthetic:frames=2000,seed=1 --out loops.csv \
     [--config configs/detector.py] [--config.top_k=8] [--alpha 0.9 --beta 0.9 --gamma 0.9]
 
 Fields (all similarities are cosines of L2-normalised features, in [-1, 1]):
-  mode            two_tier (Data(H) ranges, then Data(L)) | single (Data(L) over every frame)
+  mode            sequence (default: Data(L) over every frame, sequence-matched, verified) |
+                  two_tier (seed 001: Data(H) ranges, then Data(L)) | single (Data(L) argmax)
+  sequence        mode sequence: queries per trajectory; 0 (default) = 15, 8 or 5, picked from how
+                  fast the stream's first 100 frames change (15 across traversals)
+  threshold       mode sequence: the score a loop needs (z-units); `lcd detect` uses the model's
+                  calibrated one
   alpha           Data(H) gate: key frames at least this similar open their frame ranges
   beta            key-frame rule: a frame less similar than beta to the reference frame is a key frame
   gamma           Data(L) gate: the best frame of the open ranges is a loop when at least this similar

@@ -13,12 +13,15 @@ import pytest
 
 from lcd_jax.cli import main
 from lcd_jax.detector.config import default_config
+from lcd_jax.eval import sequence
 from tests.conftest import tiny_ae_config
 
 WORLD = "synthetic:frames=240,blocks=2,loops=1,speed=0.5,size=32x64,exclude=20"
-SEQUENCE = default_config().sequence
-# The first query whose trajectory has half its steps (min_fraction 0.5) past the 20-frame window.
-FIRST_SEQUENCE_QUERY = 20 + math.ceil(SEQUENCE / 2) - 1
+
+
+def first_sequence_query(length: int) -> int:
+  """The first query whose trajectory has half its steps (min_fraction 0.5) past the 20-frame window."""
+  return 20 + math.ceil(length / 2) - 1
 
 
 @pytest.fixture(scope="module")
@@ -119,11 +122,11 @@ def test_detect_default_pipeline_threshold_and_its_source(workdir, tmp_path, cap
   assert row["mode"] == "sequence" and row["threshold"] == -100.0 and row["threshold_source"] == "given"
   assert "32 pixels high" in row["verify_skipped"]
   # Every query reports its best match once half a trajectory can see the map.
-  assert row["n_declared"] == 240 - FIRST_SEQUENCE_QUERY
+  assert row["n_declared"] == 240 - first_sequence_query(row["sequence"])
   rc = main(["detect", "--workdir", workdir, "--dataset", WORLD, "--json", js, "--no-progress"])
   row = json.load(open(js))["rows"][0]
   assert rc == 0 and row["threshold"] == 2.5 and "no validation split with loops" in row["threshold_source"]
-  assert row["n_declared"] < 240 - FIRST_SEQUENCE_QUERY
+  assert row["n_declared"] < 240 - first_sequence_query(row["sequence"])
 
 
 def test_detect_says_so_when_no_loop_reaches_the_threshold(workdir, tmp_path, capsys):
@@ -132,8 +135,7 @@ def test_detect_says_so_when_no_loop_reaches_the_threshold(workdir, tmp_path, ca
   assert main(["detect", "--workdir", workdir, "--dataset", WORLD, "--out", out, "--threshold", "50",
                "--no-progress"]) == 0
   err = capsys.readouterr().err
-  assert "no loop reached the threshold 50 (given); the best candidate scored" in err, err
-  assert "--config.sequence=5" in err                # the default 15-query sequence gets the key-frame hint
+  assert "no loop reached the threshold 50 of " in err and "-query sequences (given); the best candidate scored" in err
   assert open(out).read().strip() == "query,match,score,verified"
   assert main(["detect", "--workdir", workdir, "--dataset", WORLD, "--out", out, "--mode", "two_tier",
                "--consistency", "1000", "--no-progress"]) == 0    # no streak of 1000 in 240 frames
@@ -145,7 +147,7 @@ def test_detect_says_so_when_no_loop_reaches_the_threshold(workdir, tmp_path, ca
 
 def test_detect_matches_single_frames_on_unordered_data(workdir, tmp_path, capsys):
   """ordered=0: no sequence matching (every query from frame 20, the window, reports its best match),
-  and the JSON says why; the same frames in order use the default trajectories (from FIRST_SEQUENCE_QUERY on)."""
+  and the JSON says why; the same frames in order use the default trajectories (from first_sequence_query on)."""
   from lcd_jax.eval.sequence import UNORDERED
   js = str(tmp_path / "m.json")
   rc = main(["detect", "--workdir", workdir, "--dataset", WORLD + ",ordered=0", "--json", js, "--threshold", "-100",
@@ -156,8 +158,8 @@ def test_detect_matches_single_frames_on_unordered_data(workdir, tmp_path, capsy
   assert UNORDERED in capsys.readouterr().err
   main(["detect", "--workdir", workdir, "--dataset", WORLD, "--json", js, "--threshold", "-100", "--no-progress"])
   row = json.load(open(js))["rows"][0]
-  assert row["sequence"] == SEQUENCE and row["sequence_skipped"] is None
-  assert row["n_declared"] == 240 - FIRST_SEQUENCE_QUERY
+  assert row["sequence"] in sequence.AUTO_LENGTHS and row["sequence_skipped"] is None
+  assert row["n_declared"] == 240 - first_sequence_query(row["sequence"])
 
 
 def test_detect_sweep_prints_table_one(workdir, tmp_path, capsys):

@@ -11,6 +11,7 @@ import pytest
 
 from lcd_jax.detector import LoopDetector
 from lcd_jax.errors import LcdError
+from lcd_jax.eval import sequence
 from lcd_jax.detector import mapstore
 from lcd_jax.detector import state as S
 from tests.test_detector import ROUTE_CFG, _revisited_route, encoder, make  # noqa: F401 (fixture)
@@ -102,7 +103,8 @@ def test_state_survives_the_map_arrays(encoder):
     assert (la.match, la.score) == (lb.match, lb.score)
   header, arrays = mapstore.to_arrays(a)
   assert arrays["high"].dtype == np.int8 and arrays["high_scales"].shape == (a.n_keyframes,)
-  assert len(arrays["rows_sequence_lengths"]) == params.sequence
+  assert len(arrays["rows_sequence_lengths"]) == params.history_length
+  assert len(header["change_1"]) == len(header["change_lag"]) == 40 - sequence.CHANGE_LAG   # picks the length
   c = mapstore.from_arrays(params, header, arrays, "mem", *encoder.dims)
   for i in range(40, 60):
     a, la = S.add(params, a, lows[i], highs[i], t=i)
@@ -179,3 +181,40 @@ def test_a_map_loaded_with_another_data_h_is_a_one_line_error(encoder, tmp_path)
   with pytest.raises(LcdError, match="load it with the data_h it was built with") as e:
     load_map(path, encoder, config_overrides={"data_h": "high"})
   assert len(str(e.value).splitlines()) == 1 and path in str(e.value)
+
+
+def test_auto_length_follows_how_fast_the_frames_change():
+  """sequence = 0: a stream whose neighbouring frames are alike gets the longest trajectories and
+  the same route 8x sparser the shortest; the first CHANGE_FRAMES frames decide, and a fixed
+  length ignores the changes."""
+  from lcd_jax.detector.config import default_config
+  from tests.test_sequence import _smooth_walk
+  route = _smooth_walk(np.random.default_rng(0), 8 * 120, 16).astype(np.float32)
+  c = default_config()
+  c.update(sequence=0, center="none", exclude=5, shift_steps=0, threshold=2.0)
+  c.geometric.enabled = False
+  params = S.DetectorParams.of(c)
+
+  def stream(frames, p):
+    state, lengths = S.empty(p, 16, 16), []
+    for i, z in enumerate(frames):
+      state, found = S.add(p, state, z, z, t=i)
+      lengths.append(found.sequence)
+    return state, lengths
+
+  dense, lengths = stream(route[:120], params)
+  assert S.sequence_length(params, dense) == sequence.AUTO_LENGTHS[0] == lengths[-1]
+  assert len(dense.change_1) == sequence.CHANGE_FRAMES
+  sparse, lengths = stream(route[::8], params)
+  assert S.sequence_length(params, sparse) == sequence.AUTO_LENGTHS[-1] == lengths[-1]
+  fixed = S.DetectorParams.of(_with(c, sequence=8))
+  state, lengths = stream(route[::8], fixed)
+  assert set(lengths) == {8} and state.change_1 == ()
+  assert S.sequence_length(params, S.empty(params, 16, 16), in_sequence=False) == sequence.AUTO_LENGTHS[0]
+
+
+def _with(config, **changes):
+  c = config.copy_and_resolve_references()
+  c.update(**changes)
+  return c
+

@@ -148,7 +148,7 @@ def run(args) -> int:
   config = _config(args)
   progress = not args.no_progress
   sequence_skipped = None
-  if not dataset.ordered and int(config.sequence) > 1 and str(config.mode) == "sequence":
+  if not dataset.ordered and int(config.sequence) != 1 and str(config.mode) == "sequence":
     sequence_skipped = sequence.UNORDERED
     config.sequence = 1
     print(f"lcd detect: {spec}: {sequence_skipped}", file=sys.stderr)
@@ -207,7 +207,7 @@ def run(args) -> int:
       row.update({"alpha": float(det.config.alpha), "beta": float(det.config.beta), "gamma": float(det.config.gamma),
                   "exclude": int(metrics["exclude"]), "mode": str(det.config.mode), "mask": str(det.config.mask),
                   "threshold_source": threshold_source, "verify_skipped": det.geometry_skipped,
-                  "sequence_skipped": sequence_skipped, "sequence": int(det.config.sequence),
+                  "sequence_skipped": sequence_skipped,
                   "timing": "batch" if args.batch else "online"})
       atomic_write_json(args.json_path, {"dataset": spec, "protocol": dataset.protocol,
                                          "n_frames": int(metrics["n_frames"]), "rows": [row]})
@@ -227,13 +227,8 @@ def _note_no_loop(det, result, threshold_source: str) -> None:
     print(f"lcd detect: note: no loop passed gamma {float(det.config.gamma):.3g} (with consistency "
           f"{int(det.config.consistency)}); {best}: pass a lower --gamma to see more", file=sys.stderr)
     return
-  hint = ""
-  if int(det.config.sequence) > 5:
-    # A threshold fitted on video-rate training frames is too strict for frames far apart
-    # (experiments/2026-12-22_verification_and_sequence_length.md).
-    hint = "; for key frames far apart try --config.sequence=5"
-  print(f"lcd detect: note: no loop reached the threshold {float(det.config.threshold):.3g} ({threshold_source}); "
-        f"{best}: pass a lower --threshold to see more{hint}", file=sys.stderr)
+  print(f"lcd detect: note: no loop reached the threshold {float(det.config.threshold):.3g} of {det.sequence_length}-query "
+        f"sequences ({threshold_source}); {best}: pass a lower --threshold to see more", file=sys.stderr)
 
 
 def _run_sweep(args, model, dataset, config, progress) -> int:

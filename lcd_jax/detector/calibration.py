@@ -53,6 +53,8 @@ def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool =
   parts = [ds for ds in mixture.load_parts(model.config.data, split="val") if ds.gt is not None and ds.gt.any()]
   require(len(parts) > 0, f"{model.config.data}: the model's training data has no validation split with loops "
                           "to calibrate the detector on; pass --threshold T (or --config.threshold=T)")
+  if int(config.sequence) != 1 and any(ds.ordered for ds in parts):
+    parts = [ds for ds in parts if ds.ordered]   # sets of place pairs (VPR-Bench) are not streams to match in order
   cfg = config.copy_and_resolve_references()
   cfg.threshold = -1e9   # every candidate verified: the scores as they would be just above the threshold
   false_scores, names = {"verified": [], "unverified": []}, []

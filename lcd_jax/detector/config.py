@@ -18,7 +18,9 @@ def default_config() -> ml_collections.ConfigDict:
   # mode = sequence: score = the mean standardised similarity along the best trajectory of the last
   # `sequence` queries (eval/sequence.py), + verify_weight x inliers / (inliers + min_inliers) for the
   # best of its top `verify_top_k` candidates (geometry.py); a loop when score >= threshold.
-  c.sequence = 15             # queries: of 10 / 15 / 20, the best R@100P on worlds 4, 6 and Nordland val (experiments/)
+  c.sequence = 0              # queries; 0 = auto: in-sequence 15, 8 or 5 as neighbouring frames change slowly or
+                               # fast (sequence.auto_length: 15 suits video rates, 5 frames 8x further apart; worlds
+                               # 4 and 6, experiments/), across traversals 15 (best on Nordland val)
   c.verify_top_k = 5
   c.verify_weight = 2.0
   c.threshold = 2.5            # z-units; `lcd detect` uses the model's calibrated one (detector_calibration.json)
@@ -33,7 +35,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.beta = 0.6                 # key frames: a frame whose similarity to the reference frame < beta is a new key frame
   c.gamma = 0.4                # Data(L): a frame of an open range with low-dim similarity >= gamma is a loop
                                # (whitened models, model.whiten=pairs, score true revisits lower: ~0.2 suits
-                               # them, e.g. Nordland R@1 0.138 vs 0.037 at 0.4; experiments/README.md)
+                               # them, e.g. Nordland R@1 0.138 vs 0.037 at 0.4; experiments/2026-12-13_results.md)
   c.exclude = 50               # exclusion window: query i may match only frames j <= i - exclude
   c.top_k = 16                 # key frames fetched from Data(H) per query (those >= alpha open ranges)
   c.range_margin = 2           # frames added on both sides of a key frame's range

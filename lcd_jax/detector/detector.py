@@ -3,11 +3,12 @@
 Default (`mode = "sequence"`), per frame: mask dynamic objects, encode, compare the
 descriptor with every frame older than the exclusion window (Data(L)), standardise that
 row, score every candidate by the best straight trajectory through the last `sequence`
-queries' rows (`eval/sequence.py`, the same numbers as `lcd eval --seq`), verify the
-top `verify_top_k` candidates with ORB + RANSAC and add `verify_weight` x their inlier
-score (`geometry.py`); the best is a loop when its score reaches `threshold`. Scores are
-in standard deviations of the query's own row, so one threshold suits every model;
-`lcd detect` takes the one calibrated on the model's held-out training data.
+queries' rows (`eval/sequence.py`, the same numbers as `lcd eval --seq`; by default the length
+follows how fast the stream's first frames change), verify the top `verify_top_k` candidates
+with ORB + RANSAC and add `verify_weight` x their inlier score (`geometry.py`); the best is a
+loop when its score reaches `threshold`. Scores are in standard deviations of the query's own
+row, so one threshold suits every model and length; `lcd detect` takes the one calibrated on the
+model's held-out training data.
 
 Seed 001's two-tier pipeline (`mode = "two_tier"`), per frame (`add`): mask dynamic
 objects and fill them, encode to a low-dimensional descriptor (Data(L), every frame)
@@ -85,7 +86,7 @@ def _resolve_config(config):
 
 def _check_config(c) -> None:
   require(c.mode in MODES, f"detector mode {c.mode!r}: use one of {', '.join(MODES)}")
-  require(int(c.sequence) >= 1, f"detector sequence={c.sequence}: a trajectory has at least 1 query")
+  require(int(c.sequence) >= 0, f"detector sequence={c.sequence}: a trajectory has at least 1 query (0 = auto)")
   require(int(c.verify_top_k) >= 1, f"detector verify_top_k={c.verify_top_k}: verify at least 1 candidate")
   for name in ("alpha", "beta", "gamma"):
     v = float(c[name])
@@ -187,6 +188,12 @@ class LoopDetector:
 
   def __len__(self) -> int:
     return self._state.n_frames + (self._deferred is not None)
+
+  @property
+  def sequence_length(self) -> int:
+    """Queries per trajectory for the next in-sequence query (mode sequence): the config's, or the
+    one the stream's first frames picked (sequence = 0)."""
+    return det_state.sequence_length(self.params, self.state)
 
   @property
   def center(self) -> tuple[np.ndarray, np.ndarray] | None:

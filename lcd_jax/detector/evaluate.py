@@ -253,7 +253,7 @@ def metrics_row(metrics: dict, detector) -> dict:
   """The `detector` row of an eval JSON (PROTOCOL.md's keys first, then the operating point)."""
   row = {"method": "detector", **{k: round(float(metrics[k]), 6) for k in ("r_at_1", "r_at_100p", "ap")},
          "n_queries": int(metrics["n_queries"]), "ms_per_query": round(float(metrics["ms_per_query"]), 4),
-         "threshold": round(float(detector.config.threshold), 4)}
+         "threshold": round(float(detector.config.threshold), 4), "sequence": int(detector.sequence_length)}
   row.update({k: round(float(metrics[k]), 6) for k in ("precision", "recall", "accuracy", "reported_r_at_1",
                                                         "reported_r_at_100p", "reported_ap")})
   row.update(n_declared=int(metrics["n_declared"]), n_keyframes=int(metrics["n_keyframes"]))

@@ -3,7 +3,8 @@
 One `.npz` file (no pickles) holding a `DetectorState` (state.py) as it is: a JSON header
 (format, version, config, model fingerprint, the state's scalars) and the arrays: Data(L)
 descriptors and frame ids of every frame, key-frame indices and their Data(H) features, the
-reference descriptor, warm-up frames, the last queries' sequence rows, the frames kept for
+reference descriptor, warm-up frames, the last queries' sequence rows, the first frames' changes
+(which pick the sequence length), the frames kept for
 geometric verification and the motion masker's previous frame. `to_arrays` / `from_arrays`
 are the state <-> file mapping. Data(H) is saved in the index's storage dtype (int8 rows with their
 scales by default: version 2; version 1 maps held float32 and still load). Written
@@ -72,7 +73,8 @@ def to_arrays(state: det_state.DetectorState) -> tuple[dict, dict]:
   config, the model's fingerprint and the masker's state."""
   header = {"n_frames": state.low.n, "n_keyframes": state.keyframes.n, "n_pending": len(state.pending),
             "ref_pending": bool(state.ref_pending), "streak": int(state.streak), "n_queries": int(state.n_queries),
-            "last_query": None if state.last_query is None else [int(v) for v in state.last_query]}
+            "last_query": None if state.last_query is None else [int(v) for v in state.last_query],
+            "change_1": list(state.change_1), "change_lag": list(state.change_lag)}
   arrays = {"low": state.low.view, "t": state.t.view, "keyframes": state.keyframes.view,
             "ref": np.zeros(0, np.float32) if state.ref is None else state.ref, "high": state.high.view}
   if state.high_scales is not None:
@@ -131,7 +133,8 @@ def from_arrays(params: det_state.DetectorParams, header: dict, arrays: dict, pa
       ref=arrays["ref"] if arrays["ref"].size else None, ref_pending=bool(header["ref_pending"]),
       streak=int(header["streak"]), n_queries=int(header["n_queries"]),
       last_query=None if header["last_query"] is None else tuple(header["last_query"]), pending=pending,
-      **histories)
+      change_1=tuple(float(v) for v in header.get("change_1", ())),   # absent from maps of fixed-length configs
+      change_lag=tuple(float(v) for v in header.get("change_lag", ())), **histories)
   if "mu_low" in arrays:
     state = det_state.with_center(state, arrays["mu_low"], arrays["mu_high"])
   return state

@@ -22,6 +22,7 @@ the buffer first.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -96,7 +97,7 @@ class DetectorParams:
   keyframe_feature: str
   center: str
   center_frames: int
-  sequence: int
+  sequence: int                        # queries per trajectory; 0 = chosen from the stream (sequence.auto_length)
   verify_top_k: int
   verify_weight: float
   threshold: float
@@ -105,12 +106,11 @@ class DetectorParams:
   geometric_required: bool
   high_dtype: str                      # how Data(H) rows are stored (the exact index's dtype; else float32)
   geometry: geometry.GeometricParams
-  sequence_params: sequence.SequenceParams
   shift: shifts.ShiftParams            # mode = sequence: shift search of each query (steps 0 = off)
 
   @classmethod
   def of(cls, c) -> "DetectorParams":
-    derived = ("geometric", "geometric_required", "high_dtype", "geometry", "sequence_params", "shift")
+    derived = ("geometric", "geometric_required", "high_dtype", "geometry", "shift")
     names = [f.name for f in dataclasses.fields(cls) if f.name not in derived]
     cast = {f.name: f.type for f in dataclasses.fields(cls)}
     kinds = {"str": str, "float": float, "int": int, "bool": bool}
@@ -118,9 +118,13 @@ class DetectorParams:
     return cls(**values, geometric=bool(c.geometric.enabled), geometric_required=bool(c.geometric.required),
                high_dtype=str(c.data_h_dtype) if c.index == "exact" else "float32",
                geometry=geometry.GeometricParams.of(c.geometric),
-               sequence_params=sequence.SequenceParams(length=int(c.sequence)),
                shift=shifts.ShiftParams(steps=int(c.shift_steps) if c.mode == "sequence" else 0,
                                         step_fraction=float(c.shift_fraction), penalty=float(c.shift_penalty)))
+
+  @property
+  def history_length(self) -> int:
+    """Standardised rows kept: as many as the longest trajectory may use."""
+    return self.sequence if self.sequence > 0 else max(sequence.AUTO_LENGTHS)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -151,6 +155,8 @@ class DetectorState:
   n_queries: int = 0
   mu: tuple | None = None              # (mu_low, mu_high) features are centred on (center = mean)
   pending: tuple = ()                  # warm-up frames, until the mean is known
+  change_1: tuple = ()                 # sequence = 0: the first frames' cosine distances to the previous frame
+  change_lag: tuple = ()               # ... and to the frame sequence.CHANGE_LAG back
 
   @property
   def n_frames(self) -> int:
@@ -194,6 +200,7 @@ class Lookup:
   n_ranges: int
   detection: Detection | None
   verify_skipped: str | None = None
+  sequence: int = 0                    # mode = sequence: the trajectory's length in queries
 
 
 # ----------------------------------------------------------------------------- centring and insertion
@@ -257,6 +264,10 @@ def _insert_centred(params, state, low, high, t: int, image, keyframe) -> Detect
     state = dataclasses.replace(state, ref_pending=True)
   changes = {"low": state.low.append(low), "t": state.t.append(t),
              "images": state.images.append(image if params.geometric else None)}
+  if params.mode == "sequence" and params.sequence == 0 and n >= sequence.CHANGE_LAG \
+      and len(state.change_1) < sequence.CHANGE_FRAMES:
+    changes.update(change_1=state.change_1 + (1.0 - float(low @ state.low.view[n - 1]),),
+                   change_lag=state.change_lag + (1.0 - float(low @ state.low.view[n - sequence.CHANGE_LAG]),))
   if keyframe:
     stored, scale = quantize(high[None], params.high_dtype)
     changes.update(keyframes=state.keyframes.append(n), high=state.high.extend(stored))
@@ -287,6 +298,18 @@ class OrbCache:
     if keep_as is not None:   # this frame's index once stored: found again if the same array is stored there
       self._features[keep_as] = (image, f)
     return f
+
+
+def sequence_length(params: DetectorParams, state: DetectorState, in_sequence: bool = True) -> int:
+  """Queries per trajectory now: the config's, or (sequence = 0) the one the stream's first frames pick."""
+  if params.sequence > 0:
+    return params.sequence
+  return sequence.auto_length(sequence.change_ratio(state.change_1, state.change_lag), in_sequence=in_sequence)
+
+
+@functools.lru_cache(maxsize=None)
+def _sequence_params(length: int) -> sequence.SequenceParams:
+  return sequence.SequenceParams(length=length)
 
 
 def keyframes_by(state: DetectorState, max_frame: int) -> int:
@@ -403,9 +426,11 @@ def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, i
   else:
     row = np.zeros(0, np.float32)
   key = "history" if in_sequence else "query_history"
-  history = (getattr(state, key) + (sequence.standardize_row(row),))[-params.sequence:]
+  history = (getattr(state, key) + (sequence.standardize_row(row),))[-params.history_length:]
   state = dataclasses.replace(state, **{key: history})
-  seq = sequence.online_sequence_row(list(history), in_sequence=in_sequence, params=params.sequence_params)
+  length = sequence_length(params, state, in_sequence)
+  seq = sequence.online_sequence_row(list(history[-length:]), in_sequence=in_sequence,
+                                     params=_sequence_params(length))
   match, score, verified, skipped = -1, -np.inf, None, None
   finite = np.flatnonzero(np.isfinite(seq))
   if len(finite):
@@ -436,7 +461,7 @@ def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, i
   if match >= 0 and score >= params.threshold and not (params.geometric_required and verified is False):
     detection = Detection(query=int(query_t), match=int(state.t.view[match]), score=score, verified=verified)
   return state, Lookup(match=match, score=score, n_ranges=int(match >= 0), detection=detection,
-                       verify_skipped=skipped)
+                       verify_skipped=skipped, sequence=length)
 
 
 def _shift_searched(params, state, row_N, shifted_low_KxD, high, n_ok: int) -> np.ndarray:
