@@ -74,10 +74,12 @@ def test_patchnorm_sad_and_cosine():
   pn = B.block_patch_normalize(x).reshape(6, -1)
   np.testing.assert_allclose(S, -np.abs(pn[:, None] - pn[None]).mean(-1), rtol=1e-4, atol=1e-5)
   assert np.all(S.argmax(1) == np.arange(6))
-  Sc = B.PatchNorm().similarity(ds)   # cosine by default: its strongest setting
+  Sc = B.PatchNorm().similarity(ds, centre=False)   # cosine by default: its strongest setting
   unit = pn / np.linalg.norm(pn, axis=1, keepdims=True)
   np.testing.assert_allclose(Sc, unit @ unit.T, rtol=1e-4, atol=1e-5)
   np.testing.assert_allclose(np.diag(Sc), 1.0, atol=1e-5)
+  centred = B.centred_on_own_mean(unit)   # across traversals, by default, each centred on its own mean
+  np.testing.assert_allclose(B.PatchNorm().similarity(ds), centred @ centred.T, rtol=1e-4, atol=1e-5)
   with pytest.raises(LcdError, match="metric"):
     B.PatchNorm(metric="l2")
 
@@ -304,11 +306,15 @@ def test_nordland_a_baselines_near_reference_numbers():
   def r1(S):
     return P.evaluate_similarity(S, ds)["r_at_1"]
 
-  assert r1(B.RawPixels().similarity(ds)) == pytest.approx(0.114, abs=0.03)
-  assert r1(B.PatchNorm().similarity(ds)) == pytest.approx(0.160, abs=0.03)
+  # The descriptors as published (centre=False), then as `lcd eval` compares two traversals.
+  assert r1(B.RawPixels().similarity(ds, centre=False)) == pytest.approx(0.114, abs=0.03)
+  assert r1(B.PatchNorm().similarity(ds, centre=False)) == pytest.approx(0.160, abs=0.03)
   assert r1(B.PatchNorm(metric="sad").similarity(ds)) == pytest.approx(0.086, abs=0.02)
-  assert r1(B.Hog().similarity(ds)) == pytest.approx(0.271, abs=0.02)
-  assert r1(B.Hog(block=3).similarity(ds)) == pytest.approx(0.214, abs=0.03)
+  assert r1(B.Hog().similarity(ds, centre=False)) == pytest.approx(0.271, abs=0.02)
+  assert r1(B.Hog(block=3).similarity(ds, centre=False)) == pytest.approx(0.214, abs=0.03)
+  assert r1(B.RawPixels().similarity(ds)) == pytest.approx(0.301, abs=0.03)
+  assert r1(B.PatchNorm().similarity(ds)) == pytest.approx(0.192, abs=0.03)
+  assert r1(B.Hog().similarity(ds)) == pytest.approx(0.381, abs=0.02)
   seq = B.SeqSlam()
   DD = seq.differences(ds)  # shares the memoised SAD matrix with PatchNorm above
   assert r1(seq.match(DD, ds)) == pytest.approx(0.774, abs=0.02)

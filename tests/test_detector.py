@@ -236,6 +236,13 @@ def test_cross_traversal_insert_then_query(encoder):
   cand, score = run_sequence(det, db, db[::-1].copy(), progress=False)
   np.testing.assert_array_equal(cand, np.arange(8)[::-1])      # each query finds its own frame
   assert np.all(score > 0.99)
+  # Mode sequence: queries of another traversal use the longest automatic length, or the config's.
+  from lcd_jax.detector.evaluate import process_sequence
+  for length, used in ((0, 15), (4, 4)):
+    det = make(encoder, mode="sequence", sequence=length, threshold=-100.0, center="none",
+               **{"geometric.enabled": False})
+    r = process_sequence(det, db, db[::-1].copy(), progress=False)
+    assert r.sequence == used == det.sequence_length(in_sequence=False)
 
 
 def test_geometric_verification_accepts_same_scene_rejects_other():

@@ -307,3 +307,46 @@ def test_cli_bad_stage_flags_are_one_line_errors(loop_spec, capsys):
   assert main(["eval", "--dataset", loop_spec, "--baselines", "raw", "--verify", "-1"]) == 2
   err = capsys.readouterr().err.strip()
   assert "--verify -1" in err and len(err.splitlines()) == 1
+
+
+class _PixelModel:
+  """describe = the L2-normalised pixels (no centring of its own), similarity = dot; `head` as given."""
+
+  def __init__(self, head="embedding"):
+    import types
+    self.module = types.SimpleNamespace(head=head)
+
+  def describe(self, images, batch_size=256):
+    x = np.asarray(images, np.float32).reshape(len(images), -1)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+  def similarity(self, za, zb):
+    return za @ zb.T
+
+
+def test_model_rows_centre_each_traversal_on_its_own_mean():
+  """Across traversals the model's (and the cosine baselines') descriptors are centred per traversal:
+  a brightness pattern that the whole query traversal shares (a season, the night) no longer
+  decides the match, and a constant added to every descriptor changes nothing. In-sequence data and
+  a learned pair head (concat) are compared as described."""
+  from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
+  from lcd_jax.eval import baselines
+  rng = np.random.default_rng(0)
+  places = 100 + rng.normal(0, 4, (30, 8, 12))   # places that differ by little
+  condition = rng.uniform(0, 120, (8, 12))       # and what every query frame gains, by much more
+  ds = Dataset("cross", CROSS_TRAVERSAL, places.astype(np.uint8), gt=np.eye(30, dtype=bool),
+               queries=np.clip(places + condition + rng.normal(0, 2, places.shape), 0, 255).astype(np.uint8))
+  centred = runner.model_method(_PixelModel()).similarity(ds)
+  plain = runner.model_method(_PixelModel("concat")).similarity(ds)
+  r_at_1 = lambda S: float(np.mean(S.argmax(1) == np.arange(30)))
+  assert r_at_1(centred) == 1.0 and r_at_1(plain) < 0.2
+  z = _PixelModel().describe(ds.queries)
+  np.testing.assert_allclose(baselines.centred_on_own_mean(z + 0.3), baselines.centred_on_own_mean(z), atol=1e-5)
+  np.testing.assert_allclose(np.linalg.norm(baselines.centred_on_own_mean(z), axis=1), 1.0, atol=1e-5)
+  # The cosine baselines do the same; patchnorm's SAD (SeqSLAM's difference) compares as it describes.
+  assert r_at_1(baselines.make_baseline("raw").similarity(ds)) == 1.0
+  sad = baselines.make_baseline("patchnorm", metric="sad")
+  assert not sad.cosine and np.allclose(sad.similarity(ds), sad.compare(sad.describe(ds.queries), sad.describe(ds.frames)))
+  seq = Dataset("seq", IN_SEQUENCE, places.astype(np.uint8), gt=np.zeros((30, 30), bool), exclude=1)
+  z = _PixelModel().describe(seq.frames)
+  np.testing.assert_allclose(runner.model_method(_PixelModel()).similarity(seq), z @ z.T, atol=1e-6)

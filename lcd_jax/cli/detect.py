@@ -227,7 +227,7 @@ def _note_no_loop(det, result, threshold_source: str) -> None:
     print(f"lcd detect: note: no loop passed gamma {float(det.config.gamma):.3g} (with consistency "
           f"{int(det.config.consistency)}); {best}: pass a lower --gamma to see more", file=sys.stderr)
     return
-  print(f"lcd detect: note: no loop reached the threshold {float(det.config.threshold):.3g} of {det.sequence_length}-query "
+  print(f"lcd detect: note: no loop reached the threshold {float(det.config.threshold):.3g} of {result.sequence}-query "
         f"sequences ({threshold_source}); {best}: pass a lower --threshold to see more", file=sys.stderr)
 
 

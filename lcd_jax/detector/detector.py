@@ -189,11 +189,10 @@ class LoopDetector:
   def __len__(self) -> int:
     return self._state.n_frames + (self._deferred is not None)
 
-  @property
-  def sequence_length(self) -> int:
-    """Queries per trajectory for the next in-sequence query (mode sequence): the config's, or the
-    one the stream's first frames picked (sequence = 0)."""
-    return det_state.sequence_length(self.params, self.state)
+  def sequence_length(self, in_sequence: bool = True) -> int:
+    """Queries per trajectory of the next query (mode sequence): the config's, or (sequence = 0) the
+    one the stream's first frames picked, 15 for queries of another traversal."""
+    return det_state.sequence_length(self.params, self.state, in_sequence)
 
   @property
   def center(self) -> tuple[np.ndarray, np.ndarray] | None:

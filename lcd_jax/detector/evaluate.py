@@ -37,6 +37,7 @@ class SequenceResult:
   ms_per_query: float         # median wall time per query (see `online`)
   n_keyframes: int
   n_frames: int
+  sequence: int = 0           # mode sequence: the trajectory length of the last query
 
 
 @dataclasses.dataclass
@@ -103,10 +104,10 @@ def process_sequence(detector, frames=None, queries=None, *, features: Features 
   raw_c = np.full(n_q, -1, np.int64)
   raw_s = np.full(n_q, -np.inf)
   verified = np.full(n_q, -1, np.int8)
-  times = []
+  times, length = [], [0]
 
   def record(i, lk):
-    raw_c[i], raw_s[i] = lk.match, lk.score
+    raw_c[i], raw_s[i], length[0] = lk.match, lk.score, lk.sequence
     if lk.detection is not None:
       cand[i], score[i] = lk.match, lk.detection.score
       if lk.detection.verified is not None:
@@ -152,7 +153,8 @@ def process_sequence(detector, frames=None, queries=None, *, features: Features 
   finally:
     bar.close()
   return SequenceResult(cand, score, raw_c, raw_s, verified,
-                        float(np.median(times) * 1e3) if times else float("nan"), detector.n_keyframes, n_db)
+                        float(np.median(times) * 1e3) if times else float("nan"), detector.n_keyframes, n_db,
+                        length[0])
 
 
 def _online_add(detector, image, t):
@@ -243,7 +245,8 @@ def evaluate_result(result: SequenceResult, dataset, *, exclude: int, tolerance:
   out.update(gated_accuracy(result.candidates, dataset.gt, in_sequence=in_seq, exclude=exclude, tolerance=tol))
   out.update({"reported_r_at_1": reported["r_at_1"], "reported_r_at_100p": reported["r_at_100p"],
               "reported_ap": reported["ap"], "ms_per_query": result.ms_per_query,
-              "n_keyframes": result.n_keyframes, "exclude": exclude if in_seq else 0, "tolerance": tol})
+              "n_keyframes": result.n_keyframes, "exclude": exclude if in_seq else 0, "tolerance": tol,
+              "sequence": result.sequence})
   if curve:
     out["ranking"] = ranking
   return out
@@ -253,7 +256,7 @@ def metrics_row(metrics: dict, detector) -> dict:
   """The `detector` row of an eval JSON (PROTOCOL.md's keys first, then the operating point)."""
   row = {"method": "detector", **{k: round(float(metrics[k]), 6) for k in ("r_at_1", "r_at_100p", "ap")},
          "n_queries": int(metrics["n_queries"]), "ms_per_query": round(float(metrics["ms_per_query"]), 4),
-         "threshold": round(float(detector.config.threshold), 4), "sequence": int(detector.sequence_length)}
+         "threshold": round(float(detector.config.threshold), 4), "sequence": int(metrics["sequence"])}
   row.update({k: round(float(metrics[k]), 6) for k in ("precision", "recall", "accuracy", "reported_r_at_1",
                                                         "reported_r_at_100p", "reported_ap")})
   row.update(n_declared=int(metrics["n_declared"]), n_keyframes=int(metrics["n_keyframes"]))

@@ -62,6 +62,15 @@ def l2_normalize(x_NxF: np.ndarray) -> np.ndarray:
   return x_NxF / np.where(n > 0, n, 1.0)  # an all-zero descriptor stays zero: similarity 0 with everything
 
 
+def centred_on_own_mean(z_NxF: np.ndarray) -> np.ndarray:
+  """Descriptors of one traversal minus their mean, re-normalised: what a condition (night, winter)
+  adds to every frame alike is removed before frames of two conditions are compared. Label-free.
+  Across traversals the model and the cosine baselines apply it to each traversal
+  (experiments/2026-12-22_sequence_length_from_the_stream.md)."""
+  z = np.asarray(z_NxF, np.float32)
+  return l2_normalize(z - z.mean(axis=0, keepdims=True)) if len(z) > 1 else z
+
+
 def _l1_kernel():
   import jax
   import jax.numpy as jnp
@@ -130,7 +139,8 @@ def l1_distances(a_MxP: np.ndarray, b_NxP: np.ndarray, chunk: int = 256) -> np.n
 
 
 class Baseline:
-  """describe + compare; `similarity` and `query_timer` derive from them."""
+  """describe + compare; `similarity` and `query_timer` derive from them. Methods compared by
+  cosine centre each traversal on its own mean across traversals (`centred_on_own_mean`)."""
   name = "baseline"
   sequential = False   # True for a sequence matcher itself (`lcd eval --seq` is not applied on top)
 
@@ -140,17 +150,30 @@ class Baseline:
   def compare(self, dq_MxF: np.ndarray, ddb_NxF: np.ndarray) -> np.ndarray:
     raise NotImplementedError
 
-  def similarity(self, dataset: Dataset) -> np.ndarray:
-    db = self.describe(dataset.frames)
-    q = db if dataset.queries is None else self.describe(dataset.queries)
+  @property
+  def cosine(self) -> bool:
+    return True
+
+  def _traversal(self, images: np.ndarray, centre: bool) -> np.ndarray:
+    z = self.describe(images)
+    return centred_on_own_mean(z) if centre and self.cosine else z
+
+  def similarity(self, dataset: Dataset, centre: bool = True) -> np.ndarray:
+    """S (queries x database); centre=False: the descriptors as published, also across traversals."""
+    cross = dataset.queries is not None
+    db = self._traversal(dataset.frames, centre and cross)
+    q = db if not cross else self._traversal(dataset.queries, centre)
     return self.compare(q, db).astype(np.float32, copy=False)
 
   def query_timer(self, dataset: Dataset) -> Callable[[int], object]:
-    db = self.describe(dataset.frames)
+    cross = dataset.queries is not None
+    db = self._traversal(dataset.frames, cross)
     images = query_images(dataset)
+    mu = self.describe(images).mean(axis=0) if cross and self.cosine else None
 
     def step(i: int):
-      return self.compare(self.describe(images[i:i + 1]), db)[0].argmax()
+      z = self.describe(images[i:i + 1])
+      return self.compare(z if mu is None else l2_normalize(z - mu), db)[0].argmax()
     return step
 
 
@@ -206,6 +229,10 @@ class PatchNorm(Baseline):
 
   def __post_init__(self):
     require(self.metric in ("sad", "cosine"), f"patchnorm metric must be sad or cosine, got {self.metric!r}")
+
+  @property
+  def cosine(self) -> bool:
+    return self.metric == "cosine"
 
   def describe(self, images):
     pn = block_patch_normalize(fit_pixels(images, self.max_pixels, self.patch), self.patch)

@@ -52,7 +52,7 @@ def detect_loops(model, dataset: Dataset, *, workdir: str | None = None, thresho
   det, source = make_detector(model, config, workdir=workdir, threshold=threshold, image_size=dataset.image_size,
                               progress=progress)
   r = process_sequence(det, dataset.frames, progress=progress)
-  facts = {"threshold": float(det.config.threshold), "sequence": int(det.sequence_length), "threshold_source": source,
+  facts = {"threshold": float(det.config.threshold), "sequence": int(r.sequence), "threshold_source": source,
            "exclude": int(det.config.exclude), "verify_skipped": det.geometry_skipped}
   return reported_loops(r), facts
 
