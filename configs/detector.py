@@ -8,7 +8,7 @@ Fields (all similarities are cosines of L2-normalised features, in [-1, 1]):
   mode            sequence (default: Data(L) over every frame, sequence-matched, verified) |
                   two_tier (seed 001: Data(H) ranges, then Data(L)) | single (Data(L) argmax)
   sequence        mode sequence: queries per trajectory; 0 (default) = 15, 8 or 5, picked from how
-                  fast the stream's first 100 frames change (15 across traversals)
+                  fast the stream's last 100 frames change (15 across traversals)
   threshold       mode sequence: the score a loop needs (z-units); `lcd detect` uses the model's
                   calibrated one
   alpha           Data(H) gate: key frames at least this similar open their frame ranges

@@ -213,10 +213,11 @@ def _point_metrics(point_dir: str) -> dict:
 
 
 def _reference_row(config, name: str) -> dict:
-  """A baseline scored on the validation split of the sweep's data."""
+  """A baseline scored on the validation split of the sweep's data, uncentred like the points'
+  own scores (training scores a model without centring each traversal on its own mean)."""
   ds = load_dataset(config.data, split="val")
   t0 = time.perf_counter()
-  m = protocol.evaluate_similarity(baselines.make_baseline(name).similarity(ds), ds)
+  m = protocol.evaluate_similarity(baselines.make_baseline(name).similarity(ds, centre=False), ds)
   return {"name": f"baseline {name}", "overrides": {}, "status": "reference",
           "r_at_1": m["r_at_1"], "r_at_100p": m["r_at_100p"], "ap": m["ap"],
           "train_seconds": time.perf_counter() - t0}

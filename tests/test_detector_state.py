@@ -185,7 +185,7 @@ def test_a_map_loaded_with_another_data_h_is_a_one_line_error(encoder, tmp_path)
 
 def test_auto_length_follows_how_fast_the_frames_change():
   """sequence = 0: a stream whose neighbouring frames are alike gets the longest trajectories and
-  the same route 8x sparser the shortest; the first CHANGE_FRAMES frames decide, and a fixed
+  the same route 8x sparser the shortest; the last CHANGE_FRAMES frames decide, and a fixed
   length ignores the changes."""
   from lcd_jax.detector.config import default_config
   from tests.test_sequence import _smooth_walk
@@ -218,3 +218,24 @@ def _with(config, **changes):
   c.update(**changes)
   return c
 
+
+
+def test_a_camera_that_idles_first_gets_its_length_once_it_moves():
+  """The change ratio slides over the last CHANGE_FRAMES frames: frames that differ only by noise
+  (ratio near 1) pick the shortest length, and the same stream once it drives slowly the longest."""
+  from lcd_jax.detector.config import default_config
+  from tests.test_sequence import _smooth_walk
+  rng = np.random.default_rng(1)
+  route = _smooth_walk(rng, 300, 16).astype(np.float32)
+  idle = route[0] + 0.02 * rng.standard_normal((60, 16)).astype(np.float32)
+  c = default_config()
+  c.update(sequence=0, center="none", exclude=5, shift_steps=0)
+  c.geometric.enabled = False
+  params = S.DetectorParams.of(c)
+  state = S.empty(params, 16, 16)
+  for i, z in enumerate(np.concatenate([idle, route])):
+    state, _ = S.add(params, state, z / np.linalg.norm(z), z / np.linalg.norm(z), t=i)
+    if i == len(idle) - 1:
+      assert S.sequence_length(params, state) == sequence.AUTO_LENGTHS[-1]
+  assert S.sequence_length(params, state) == sequence.AUTO_LENGTHS[0]
+  assert len(state.change_1) == len(state.change_lag) == sequence.CHANGE_FRAMES

@@ -312,9 +312,9 @@ def test_cli_bad_stage_flags_are_one_line_errors(loop_spec, capsys):
 class _PixelModel:
   """describe = the L2-normalised pixels (no centring of its own), similarity = dot; `head` as given."""
 
-  def __init__(self, head="embedding"):
+  def __init__(self, head="embedding", distance="euclidean"):
     import types
-    self.module = types.SimpleNamespace(head=head)
+    self.module = types.SimpleNamespace(head=head, distance=distance)
 
   def describe(self, images, batch_size=256):
     x = np.asarray(images, np.float32).reshape(len(images), -1)
@@ -336,17 +336,28 @@ def test_model_rows_centre_each_traversal_on_its_own_mean():
   condition = rng.uniform(0, 120, (8, 12))       # and what every query frame gains, by much more
   ds = Dataset("cross", CROSS_TRAVERSAL, places.astype(np.uint8), gt=np.eye(30, dtype=bool),
                queries=np.clip(places + condition + rng.normal(0, 2, places.shape), 0, 255).astype(np.uint8))
-  centred = runner.model_method(_PixelModel()).similarity(ds)
+  method = runner.model_method(_PixelModel())
+  centred = method.similarity(ds)
   plain = runner.model_method(_PixelModel("concat")).similarity(ds)
   r_at_1 = lambda S: float(np.mean(S.argmax(1) == np.arange(30)))
   assert r_at_1(centred) == 1.0 and r_at_1(plain) < 0.2
+  np.testing.assert_allclose(runner.model_method(_PixelModel(distance="mahalanobis")).similarity(ds), plain)
+  # Shift search's copies and the per-query timer centre queries as `similarity` does.
+  np.testing.assert_allclose(method.against(ds)(ds.queries), centred, atol=1e-5)
+  assert method.query_timer(ds)(3) == 3
   z = _PixelModel().describe(ds.queries)
   np.testing.assert_allclose(baselines.centred_on_own_mean(z + 0.3), baselines.centred_on_own_mean(z), atol=1e-5)
   np.testing.assert_allclose(np.linalg.norm(baselines.centred_on_own_mean(z), axis=1), 1.0, atol=1e-5)
   # The cosine baselines do the same; patchnorm's SAD (SeqSLAM's difference) compares as it describes.
-  assert r_at_1(baselines.make_baseline("raw").similarity(ds)) == 1.0
+  raw = baselines.make_baseline("raw")
+  assert r_at_1(raw.similarity(ds)) == 1.0
+  np.testing.assert_allclose(raw.against(ds)(ds.queries), raw.similarity(ds), atol=1e-5)
   sad = baselines.make_baseline("patchnorm", metric="sad")
   assert not sad.cosine and np.allclose(sad.similarity(ds), sad.compare(sad.describe(ds.queries), sad.describe(ds.frames)))
   seq = Dataset("seq", IN_SEQUENCE, places.astype(np.uint8), gt=np.zeros((30, 30), bool), exclude=1)
   z = _PixelModel().describe(seq.frames)
   np.testing.assert_allclose(runner.model_method(_PixelModel()).similarity(seq), z @ z.T, atol=1e-6)
+  # In-sequence shift search hands the frames over as queries: still one traversal, not centred.
+  np.testing.assert_allclose(raw.similarity(dataclasses.replace(seq, queries=seq.frames)), raw.similarity(seq),
+                             atol=1e-6)
+  np.testing.assert_allclose(raw.against(seq)(seq.frames), raw.similarity(seq), atol=1e-6)

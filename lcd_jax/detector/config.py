@@ -16,7 +16,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.mode = "sequence"          # sequence: Data(L) over every allowed frame, sequence-matched and geometrically
                                # verified | two_tier (seed 001): Data(H) ranges, then Data(L) | single: Data(L) argmax
   # mode = sequence: score = the mean standardised similarity along the best trajectory of the last
-  # `sequence` queries (eval/sequence.py), + verify_weight x inliers / (inliers + min_inliers) for the
+  # `sequence` (or the automatic number of) queries (eval/sequence.py), + verify_weight x inliers / (inliers + min_inliers) for the
   # best of its top `verify_top_k` candidates (geometry.py); a loop when score >= threshold.
   c.sequence = 0              # queries; 0 = auto: in-sequence 15, 8 or 5 as neighbouring frames change slowly or
                                # fast (sequence.auto_length: 15 suits video rates, 5 frames 8x further apart; worlds

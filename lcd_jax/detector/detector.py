@@ -4,7 +4,7 @@ Default (`mode = "sequence"`), per frame: mask dynamic objects, encode, compare 
 descriptor with every frame older than the exclusion window (Data(L)), standardise that
 row, score every candidate by the best straight trajectory through the last `sequence`
 queries' rows (`eval/sequence.py`, the same numbers as `lcd eval --seq`; by default the length
-follows how fast the stream's first frames change), verify the top `verify_top_k` candidates
+follows how fast the stream's last 100 frames change), verify the top `verify_top_k` candidates
 with ORB + RANSAC and add `verify_weight` x their inlier score (`geometry.py`); the best is a
 loop when its score reaches `threshold`. Scores are in standard deviations of the query's own
 row, so one threshold suits every model and length; `lcd detect` takes the one calibrated on the
@@ -191,7 +191,7 @@ class LoopDetector:
 
   def sequence_length(self, in_sequence: bool = True) -> int:
     """Queries per trajectory of the next query (mode sequence): the config's, or (sequence = 0) the
-    one the stream's first frames picked, 15 for queries of another traversal."""
+    one the stream's last 100 frames pick, 15 for queries of another traversal."""
     return det_state.sequence_length(self.params, self.state, in_sequence)
 
   @property

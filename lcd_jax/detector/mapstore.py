@@ -3,7 +3,7 @@
 One `.npz` file (no pickles) holding a `DetectorState` (state.py) as it is: a JSON header
 (format, version, config, model fingerprint, the state's scalars) and the arrays: Data(L)
 descriptors and frame ids of every frame, key-frame indices and their Data(H) features, the
-reference descriptor, warm-up frames, the last queries' sequence rows, the first frames' changes
+reference descriptor, warm-up frames, the last queries' sequence rows, the last frames' changes
 (which pick the sequence length), the frames kept for
 geometric verification and the motion masker's previous frame. `to_arrays` / `from_arrays`
 are the state <-> file mapping. Data(H) is saved in the index's storage dtype (int8 rows with their

@@ -155,7 +155,7 @@ class DetectorState:
   n_queries: int = 0
   mu: tuple | None = None              # (mu_low, mu_high) features are centred on (center = mean)
   pending: tuple = ()                  # warm-up frames, until the mean is known
-  change_1: tuple = ()                 # sequence = 0: the first frames' cosine distances to the previous frame
+  change_1: tuple = ()                 # sequence = 0: the last frames' cosine distances to the previous frame
   change_lag: tuple = ()               # ... and to the frame sequence.CHANGE_LAG back
 
   @property
@@ -264,10 +264,10 @@ def _insert_centred(params, state, low, high, t: int, image, keyframe) -> Detect
     state = dataclasses.replace(state, ref_pending=True)
   changes = {"low": state.low.append(low), "t": state.t.append(t),
              "images": state.images.append(image if params.geometric else None)}
-  if params.mode == "sequence" and params.sequence == 0 and n >= sequence.CHANGE_LAG \
-      and len(state.change_1) < sequence.CHANGE_FRAMES:
-    changes.update(change_1=state.change_1 + (1.0 - float(low @ state.low.view[n - 1]),),
-                   change_lag=state.change_lag + (1.0 - float(low @ state.low.view[n - sequence.CHANGE_LAG]),))
+  if params.mode == "sequence" and params.sequence == 0 and n >= sequence.CHANGE_LAG:
+    keep = sequence.CHANGE_FRAMES - 1   # the last frames' changes: a camera that idles, then drives, is re-read
+    changes.update(change_1=state.change_1[-keep:] + (1.0 - float(low @ state.low.view[n - 1]),),
+                   change_lag=state.change_lag[-keep:] + (1.0 - float(low @ state.low.view[n - sequence.CHANGE_LAG]),))
   if keyframe:
     stored, scale = quantize(high[None], params.high_dtype)
     changes.update(keyframes=state.keyframes.append(n), high=state.high.extend(stored))
@@ -301,7 +301,7 @@ class OrbCache:
 
 
 def sequence_length(params: DetectorParams, state: DetectorState, in_sequence: bool = True) -> int:
-  """Queries per trajectory now: the config's, or (sequence = 0) the one the stream's first frames pick."""
+  """Queries per trajectory now: the config's, or (sequence = 0) the one the stream's last frames pick."""
   if params.sequence > 0:
     return params.sequence
   return sequence.auto_length(sequence.change_ratio(state.change_1, state.change_lag), in_sequence=in_sequence)
@@ -414,7 +414,7 @@ def _unverifiable(params, state, image, match: int | None = None) -> str | None:
 def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, image, in_sequence: bool,
                     orb: OrbCache, shifted_low=None) -> tuple[DetectorState, Lookup]:
   """mode = sequence: the Data(L) row over every allowed frame, standardised, sequence-matched over
-  the last `sequence` queries, size-corrected; its top candidates verified. Candidates that could
+  the last `sequence_length` queries, size-corrected; its top candidates verified. Candidates that could
   not reach the threshold even with every feature an inlier are not verified (their score stays the
   sequence score)."""
   n_ok = max_frame + 1 if (max_frame >= 0 and not state.pending) else 0

@@ -7,15 +7,16 @@ which prepares the database and returns `step(i)`: the work of one query
 (descriptor + comparison against the whole database), for `ms_per_query`.
 
 - raw:       pixels, zero-mean, L2-normalised, cosine.
-- patchnorm: SeqSLAM patch normalisation (8x8 patches to zero mean, unit std),
-             compared as SeqSLAM does: S = -mean |a - b| (sum of absolute differences / pixels).
+- patchnorm: SeqSLAM patch normalisation (8x8 patches to zero mean, unit std), cosine (metric="sad":
+             as SeqSLAM compares them, S = -mean |a - b|).
 - hog:       numpy HOG (9 unsigned orientations, 8x8 cells, 2x2 blocks, L2-Hys, as skimage), cosine.
 - seqslam:   OpenSeqSLAM: patchnorm differences, local contrast enhancement along
              the database, sequence search over a velocity range.
 - bow:       DBoW2-style ORB bag of words, TF-IDF, L1 score.
 
 Images larger than a baseline's pixel budget are area-downsampled first
-(aspect kept); Nordland's 64x32 frames are used as they are.
+(aspect kept); Nordland's 64x32 frames are used as they are. Across traversals the cosine
+baselines centre each traversal on its own mean (`centred_on_own_mean`; `centre=False`: as published).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
+from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
 from lcd_jax.errors import LcdError, require
 
 DEFAULT_BASELINES = ("raw", "patchnorm", "hog", "seqslam")
@@ -158,22 +159,30 @@ class Baseline:
     z = self.describe(images)
     return centred_on_own_mean(z) if centre and self.cosine else z
 
-  def similarity(self, dataset: Dataset, centre: bool = True) -> np.ndarray:
+  def similarity(self, dataset: Dataset, *, centre: bool = True) -> np.ndarray:
     """S (queries x database); centre=False: the descriptors as published, also across traversals."""
-    cross = dataset.queries is not None
+    cross = dataset.protocol == CROSS_TRAVERSAL   # in-sequence shift search passes `queries` too
     db = self._traversal(dataset.frames, centre and cross)
-    q = db if not cross else self._traversal(dataset.queries, centre)
+    q = db if dataset.queries is None else self._traversal(dataset.queries, centre and cross)
     return self.compare(q, db).astype(np.float32, copy=False)
 
-  def query_timer(self, dataset: Dataset) -> Callable[[int], object]:
-    cross = dataset.queries is not None
+  def against(self, dataset: Dataset) -> Callable[[np.ndarray], np.ndarray]:
+    """Describes the database once -> images -> S of those query images (shift search's copies),
+    centred as `similarity` centres the queries (on the unshifted query traversal's mean)."""
+    cross = dataset.protocol == CROSS_TRAVERSAL
     db = self._traversal(dataset.frames, cross)
-    images = query_images(dataset)
-    mu = self.describe(images).mean(axis=0) if cross and self.cosine else None
+    mu = self.describe(query_images(dataset)).mean(axis=0) if cross and self.cosine else None
+
+    def of(images):
+      z = self.describe(images)
+      return self.compare(z if mu is None else l2_normalize(z - mu), db).astype(np.float32, copy=False)
+    return of
+
+  def query_timer(self, dataset: Dataset) -> Callable[[int], object]:
+    of, images = Baseline.against(self, dataset), query_images(dataset)   # bow has no `against` of its own
 
     def step(i: int):
-      z = self.describe(images[i:i + 1])
-      return self.compare(z if mu is None else l2_normalize(z - mu), db)[0].argmax()
+      return of(images[i:i + 1])[0].argmax()
     return step
 
 
@@ -438,7 +447,13 @@ class SeqSlam(Baseline):
             "seqslam score=ratio is defined for cross-traversal data only (its second-best match would "
             "look into the exclusion window); use score=cost")
 
-  def similarity(self, dataset: Dataset) -> np.ndarray:
+  against = None   # sequence matching needs whole traversals
+
+  @property
+  def cosine(self) -> bool:
+    return False
+
+  def similarity(self, dataset: Dataset, *, centre: bool = True) -> np.ndarray:   # centre: not a cosine method
     self._check(dataset)
     return self.match(self.differences(dataset), dataset)
 
@@ -610,7 +625,13 @@ class BagOfWords(Baseline):
     if self._vocab is None:
       self.fit(dataset.frames if self.vocab_images is None else self.vocab_images)
 
-  def similarity(self, dataset):
+  against = None   # its words and weights come from the whole database and queries
+
+  @property
+  def cosine(self) -> bool:
+    return False
+
+  def similarity(self, dataset, *, centre: bool = True):   # centre: TF-IDF vectors are compared as they are
     self._ensure_vocab(dataset)
     db = self.describe(dataset.frames)
     q = db if dataset.queries is None else self.describe(dataset.queries)

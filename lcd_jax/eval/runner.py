@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from lcd_jax import geometry, io_utils
-from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
+from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
 from lcd_jax.errors import require
 from lcd_jax.eval import baselines as baselines_lib
 from lcd_jax.eval import protocol, sequence, shifts
@@ -40,43 +40,50 @@ class Method:
 
 def baseline_method(name: str, **kwargs) -> Method:
   b = baselines_lib.make_baseline(name, **kwargs)
-  return Method(name, b.similarity, b.query_timer, sequential=b.sequential)
+  return Method(name, b.similarity, b.query_timer, sequential=b.sequential, against=b.against)
 
 
 def model_method(model, name: str = "model", batch_size: int = 256) -> Method:
   """A trained model (`lcd_jax.api.Model`): S = model.similarity(describe(queries), describe(db)).
 
   Across traversals each traversal's descriptors are centred on their own mean and re-normalised
-  first (`baselines.centred_on_own_mean`), unless the model compares pairs with a learned head
-  (concat). Real-data model, held-out fifths, R@1: Nordland 0.565 -> 0.597, SPED 0.744 -> 0.777."""
-  centre = getattr(getattr(model, "module", None), "head", None) != "concat"
+  first (`baselines.centred_on_own_mean`), unless the model compares them with a learned pair head
+  (concat) or a learned metric (mahalanobis). Real-data model, held-out fifths, R@1: Nordland 0.565 -> 0.597, SPED 0.744 -> 0.777."""
+  module = getattr(model, "module", None)
+  centre = getattr(module, "head", None) != "concat" and getattr(module, "distance", "cosine") != "mahalanobis"
 
-  def describe(images, traversal: bool) -> np.ndarray:
-    z = np.asarray(model.describe(images, batch_size=batch_size), np.float32)
-    return baselines_lib.centred_on_own_mean(z) if traversal and centre else z
+  def describe(images) -> np.ndarray:
+    return np.asarray(model.describe(images, batch_size=batch_size), np.float32)
 
-  def similarity(ds: Dataset) -> np.ndarray:
-    cross = ds.queries is not None
-    z_db = describe(ds.frames, cross)
-    z_q = z_db if not cross else describe(ds.queries, cross)
+  def traversals(ds: Dataset, z_q: np.ndarray | None = None):
+    """(database descriptors as compared, the query traversal's mean to centre queries on, or None)."""
+    z_db = describe(ds.frames)
+    if not (centre and ds.protocol == CROSS_TRAVERSAL):
+      return z_db, None
+    return baselines_lib.centred_on_own_mean(z_db), (describe(ds.queries) if z_q is None else z_q).mean(axis=0)
+
+  def compare(z_q, z_db, mu_q) -> np.ndarray:
+    z_q = z_q if mu_q is None else baselines_lib.l2_normalize(z_q - mu_q)
     return np.asarray(model.similarity(z_q, z_db), np.float32)
 
+  def similarity(ds: Dataset) -> np.ndarray:
+    if ds.queries is None:
+      z = describe(ds.frames)
+      return compare(z, z, None)
+    z_q = describe(ds.queries)
+    z_db, mu_q = traversals(ds, z_q)
+    return compare(z_q, z_db, mu_q)
+
   def against(ds: Dataset):
-    cross = ds.queries is not None
-    z_db = describe(ds.frames, cross)
-    return lambda images: np.asarray(model.similarity(describe(images, cross), z_db), np.float32)
+    z_db, mu_q = traversals(ds)   # shifted copies of a query are centred on the unshifted queries' mean
+    return lambda images: compare(describe(images), z_db, mu_q)
 
   def query_timer(ds: Dataset):
-    cross = ds.queries is not None
-    z_db = describe(ds.frames, cross)
+    z_db, mu_q = traversals(ds)
     images = baselines_lib.query_images(ds)
-    mu = np.asarray(model.describe(images, batch_size=batch_size)).mean(0) if cross and centre else None
 
     def step(i: int):  # batch 1: encode one image, compare with the whole database
-      z = model.describe(images[i:i + 1], batch_size=1)
-      if mu is not None:
-        z = baselines_lib.l2_normalize(z - mu)
-      return np.asarray(model.similarity(z, z_db))[0].argmax()
+      return compare(model.describe(images[i:i + 1], batch_size=1), z_db, mu_q)[0].argmax()
     return step
 
   return Method(name, similarity, query_timer, against=against)

@@ -33,10 +33,11 @@ BOTH_WAYS = (-1.25, -1.0, -0.8, 0.8, 1.0, 1.25)
 # only a short stretch with their revisit, so they are matched over fewer queries. The stream's
 # change ratio (`change_ratio`) picks AUTO_LENGTHS[i] for the first bound it is below (the last
 # length above every bound). Worlds 1-6 at four frame rates: 0.62-0.74 at the two densest rates
-# (15 best), 0.75-0.87 at 4x sparser (8), 0.88-0.97 at 8x (5); across traversals AUTO_LENGTHS[0].
+# (15 best), 0.75-0.87 at 4x sparser (8 best), 0.88-0.97 at 8x (5 best); across traversals
+# AUTO_LENGTHS[0] (experiments/2026-12-22_sequence_length_from_the_stream.md).
 AUTO_LENGTHS = (15, 8, 5)
 AUTO_BOUNDS = (0.76, 0.88)
-CHANGE_FRAMES = 100   # the first frames of a stream whose changes pick the length
+CHANGE_FRAMES = 100   # the last frames of a stream whose changes pick the length
 CHANGE_LAG = 4        # frames: the ratio compares the change to the previous frame with the change over this lag
 
 
