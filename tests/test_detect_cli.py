@@ -212,3 +212,7 @@ def test_a_calibration_saved_with_another_quantile_is_refitted(tmp_path, monkeyp
   assert (t, len(fits)) == (3.25, 1) and json.load(open(path))["quantile"] == calibration.QUANTILE
   t, _ = calibration.threshold_for(str(tmp_path), model, config, (96, 336), progress=False)
   assert (t, len(fits)) == (3.25, 1)   # reused
+  # The automatic length's rule is part of the settings a threshold holds for.
+  fixed = config.copy_and_resolve_references()
+  fixed.sequence = 15
+  assert "auto_length" in calibration._settings(config) and "auto_length" not in calibration._settings(fixed)
