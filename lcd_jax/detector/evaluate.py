@@ -104,10 +104,11 @@ def process_sequence(detector, frames=None, queries=None, *, features: Features 
   raw_c = np.full(n_q, -1, np.int64)
   raw_s = np.full(n_q, -np.inf)
   verified = np.full(n_q, -1, np.int8)
-  times, length = [], [0]
+  times, length = [], 0
 
   def record(i, lk):
-    raw_c[i], raw_s[i], length[0] = lk.match, lk.score, lk.sequence
+    nonlocal length
+    raw_c[i], raw_s[i], length = lk.match, lk.score, lk.sequence
     if lk.detection is not None:
       cand[i], score[i] = lk.match, lk.detection.score
       if lk.detection.verified is not None:
@@ -154,7 +155,7 @@ def process_sequence(detector, frames=None, queries=None, *, features: Features 
     bar.close()
   return SequenceResult(cand, score, raw_c, raw_s, verified,
                         float(np.median(times) * 1e3) if times else float("nan"), detector.n_keyframes, n_db,
-                        length[0])
+                        length)
 
 
 def _online_add(detector, image, t):

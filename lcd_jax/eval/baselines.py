@@ -72,6 +72,23 @@ def centred_on_own_mean(z_NxF: np.ndarray) -> np.ndarray:
   return l2_normalize(z - z.mean(axis=0, keepdims=True)) if len(z) > 1 else z
 
 
+def centred_traversals(describe: Callable, dataset: Dataset, centre: bool,
+                       z_queries: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+  """(database descriptors as compared, the mean to centre query descriptors on, or None): across
+  traversals and with `centre`, the database centred on its own mean and the queries' mean.
+  z_queries: the queries' descriptors, when already described."""
+  db = describe(dataset.frames)
+  if not (centre and dataset.protocol == CROSS_TRAVERSAL and len(db) > 1 and len(dataset.queries) > 1):
+    return db, None
+  z_q = describe(dataset.queries) if z_queries is None else z_queries
+  return centred_on_own_mean(db), np.asarray(z_q, np.float32).mean(axis=0)
+
+
+def centred_queries(z_MxF: np.ndarray, mu: np.ndarray | None) -> np.ndarray:
+  """Query descriptors centred on their traversal's mean (`centred_traversals`); as they are for None."""
+  return z_MxF if mu is None else l2_normalize(np.asarray(z_MxF, np.float32) - mu)
+
+
 def _l1_kernel():
   import jax
   import jax.numpy as jnp
@@ -155,28 +172,22 @@ class Baseline:
   def cosine(self) -> bool:
     return True
 
-  def _traversal(self, images: np.ndarray, centre: bool) -> np.ndarray:
-    z = self.describe(images)
-    return centred_on_own_mean(z) if centre and self.cosine else z
-
   def similarity(self, dataset: Dataset, *, centre: bool = True) -> np.ndarray:
-    """S (queries x database); centre=False: the descriptors as published, also across traversals."""
-    cross = dataset.protocol == CROSS_TRAVERSAL   # in-sequence shift search passes `queries` too
-    db = self._traversal(dataset.frames, centre and cross)
-    q = db if dataset.queries is None else self._traversal(dataset.queries, centre and cross)
-    return self.compare(q, db).astype(np.float32, copy=False)
+    """S (queries x database); centre=False: the descriptors as published, also across traversals.
+    (In-sequence shift search passes `queries` too: the protocol, not the queries, decides.)"""
+    if dataset.queries is None:
+      z = self.describe(dataset.frames)
+      return self.compare(z, z).astype(np.float32, copy=False)
+    z_q = self.describe(dataset.queries)
+    db, mu = centred_traversals(self.describe, dataset, centre and self.cosine, z_q)
+    return self.compare(centred_queries(z_q, mu), db).astype(np.float32, copy=False)
 
   def against(self, dataset: Dataset) -> Callable[[np.ndarray], np.ndarray]:
     """Describes the database once -> images -> S of those query images (shift search's copies),
     centred as `similarity` centres the queries (on the unshifted query traversal's mean)."""
-    cross = dataset.protocol == CROSS_TRAVERSAL
-    db = self._traversal(dataset.frames, cross)
-    mu = self.describe(query_images(dataset)).mean(axis=0) if cross and self.cosine else None
-
-    def of(images):
-      z = self.describe(images)
-      return self.compare(z if mu is None else l2_normalize(z - mu), db).astype(np.float32, copy=False)
-    return of
+    db, mu = centred_traversals(self.describe, dataset, self.cosine)
+    return lambda images: self.compare(centred_queries(self.describe(images), mu), db).astype(np.float32,
+                                                                                             copy=False)
 
   def query_timer(self, dataset: Dataset) -> Callable[[int], object]:
     of, images = Baseline.against(self, dataset), query_images(dataset)   # bow has no `against` of its own

@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from lcd_jax import geometry, io_utils
-from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
+from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
 from lcd_jax.errors import require
 from lcd_jax.eval import baselines as baselines_lib
 from lcd_jax.eval import protocol, sequence, shifts
@@ -56,23 +56,17 @@ def model_method(model, name: str = "model", batch_size: int = 256) -> Method:
     return np.asarray(model.describe(images, batch_size=batch_size), np.float32)
 
   def traversals(ds: Dataset, z_q: np.ndarray | None = None):
-    """(database descriptors as compared, the query traversal's mean to centre queries on, or None)."""
-    z_db = describe(ds.frames)
-    if not (centre and ds.protocol == CROSS_TRAVERSAL):
-      return z_db, None
-    return baselines_lib.centred_on_own_mean(z_db), (describe(ds.queries) if z_q is None else z_q).mean(axis=0)
+    return baselines_lib.centred_traversals(describe, ds, centre, z_q)
 
   def compare(z_q, z_db, mu_q) -> np.ndarray:
-    z_q = z_q if mu_q is None else baselines_lib.l2_normalize(z_q - mu_q)
-    return np.asarray(model.similarity(z_q, z_db), np.float32)
+    return np.asarray(model.similarity(baselines_lib.centred_queries(z_q, mu_q), z_db), np.float32)
 
   def similarity(ds: Dataset) -> np.ndarray:
     if ds.queries is None:
       z = describe(ds.frames)
       return compare(z, z, None)
     z_q = describe(ds.queries)
-    z_db, mu_q = traversals(ds, z_q)
-    return compare(z_q, z_db, mu_q)
+    return compare(z_q, *traversals(ds, z_q))
 
   def against(ds: Dataset):
     z_db, mu_q = traversals(ds)   # shifted copies of a query are centred on the unshifted queries' mean
