@@ -1,16 +1,16 @@
 """Shared fixtures. JAX flags are never set at import time of the package; tests
 that need several devices run in a subprocess with XLA_FLAGS.
 
-The tests compile without LLVM's expensive optimisation passes: they run small programs a few
-times, so compiling dominates (15% less time), and every check holds either way
-(`LCD_TEST_XLA_OPTIMISE=1` compiles as users' runs do)."""
+The tests compile without LLVM's optimisation passes: they run small programs a few times, so
+compiling dominates, and every check holds either way (`LCD_TEST_XLA_OPTIMISE=1` compiles as
+users' runs do)."""
 
 from __future__ import annotations
 
 import os
 
 if os.environ.get("LCD_TEST_XLA_OPTIMISE") != "1":  # before JAX starts; subprocesses inherit it
-  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_llvm_disable_expensive_passes=true").strip()
+  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_llvm_disable_expensive_passes=true --xla_backend_optimization_level=0").strip()
 
 import numpy as np
 import pytest
