@@ -58,11 +58,12 @@ def test_encoder_dims_and_features(encoder):
 
 
 def test_keyframe_rule_follows_seed_001(encoder):
-  """First frame = key frame, the next = reference; a frame below beta vs the reference = key frame."""
+  """First frame = key frame, the next = reference; a frame below beta vs the reference = key frame;
+  a would-be reference below beta vs its key frame = key frame."""
   d_low, d_high = encoder.dims
   det = make(encoder, beta=0.5)
   h = basis(d_high, 0)
-  a, b = basis(d_low, 0), basis(d_low, 1)
+  a, b, c = basis(d_low, 0), basis(d_low, 1), basis(d_low, 2)
   lows = [a,   # 0: first frame -> key frame
           a,   # 1: reference (a)
           a,   # 2: sim 1 to ref -> no
@@ -70,11 +71,15 @@ def test_keyframe_rule_follows_seed_001(encoder):
           b,   # 4: new reference (b)
           basis(d_low, 1, 0, 0.5),   # 5: sim 0.89 -> no
           a,   # 6: sim 0 -> key frame
-          a]   # 7: reference
+          a,   # 7: reference
+          c,   # 8: sim 0 -> key frame
+          b,   # 9: would be the reference, but sim 0 to key frame 8 -> key frame itself
+          b,   # 10: reference (b)
+          b]   # 11: sim 1 -> no
   for lo in lows:
     det.insert_features(lo, h)
-  np.testing.assert_array_equal(det.keyframes, [0, 3, 6])
-  assert len(det) == 8
+  np.testing.assert_array_equal(det.keyframes, [0, 3, 6, 8, 9])
+  assert len(det) == 12
 
 
 def test_centring_warmup_holds_frames_until_the_mean_is_known(encoder):
@@ -232,7 +237,7 @@ def test_cross_traversal_insert_then_query(encoder):
   from lcd_jax.detector import run_sequence
   rng = np.random.default_rng(1)
   db = rng.integers(0, 255, (8, 16, 32), dtype=np.uint8)
-  det = make(encoder, alpha=-1.0, gamma=0.99, beta=1.0)   # every other frame a key frame
+  det = make(encoder, alpha=-1.0, gamma=0.99, beta=1.0)   # every frame a key frame
   cand, score = run_sequence(det, db, db[::-1].copy(), progress=False)
   np.testing.assert_array_equal(cand, np.arange(8)[::-1])      # each query finds its own frame
   assert np.all(score > 0.99)

@@ -26,7 +26,8 @@ descriptor, `data_h = "low"`; seed 001's high-dimensional pre-bottleneck maps wi
 4. optional geometric verification (ORB + RANSAC fundamental matrix);
 5. key-frame selection: the first frame is a key frame, the next one the
    reference frame; a later frame whose similarity to the reference falls below
-   beta becomes a key frame and the frame after it the new reference.
+   beta becomes a key frame and the frame after it the new reference, unless that
+   one is itself below beta against the key frame (a key frame too: frames far apart).
 
 State. Everything the detector remembers is one `DetectorState` (state.py), changed only by
 that module's pure steps; this class masks and encodes frames, keeps the search indexes that

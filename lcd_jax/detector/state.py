@@ -146,7 +146,7 @@ class DetectorState:
   keyframes: Rows            # (K,) frame indices of the key frames
   high: Rows                 # (K, D_h) Data(H), in `params.high_dtype`
   high_scales: Rows | None   # (K,) per-row scales of int8 Data(H), else None
-  ref: np.ndarray | None = None        # descriptor of the reference frame (seed 001's key frames)
+  ref: np.ndarray | None = None        # descriptor of the reference frame (of the last key frame while ref_pending)
   ref_pending: bool = False            # the next frame becomes the reference
   history: tuple = ()                  # mode sequence: the last in-sequence queries' standardised rows
   query_history: tuple = ()            # ... of the cross-traversal queries
@@ -243,16 +243,25 @@ def finish_warmup(params: DetectorParams, state: DetectorState) -> DetectorState
   return state
 
 
+def _keyframe_desc(params: DetectorParams, low, high) -> np.ndarray:
+  return low if params.keyframe_feature == "low" else high
+
+
 def _is_keyframe(params: DetectorParams, state: DetectorState, low, high) -> tuple[bool, DetectorState]:
   """Seed 001, Fig. 2: first frame = key frame; the frame after a key frame = reference; a frame
-  less similar than beta to the reference = key frame."""
-  desc = low if params.keyframe_feature == "low" else high
+  less similar than beta to the reference = key frame. And a would-be reference less similar than
+  beta to its key frame is a key frame itself: where neighbouring frames show different places
+  (frames far apart), no place is then reachable only through an unrelated key frame's range."""
+  desc = _keyframe_desc(params, low, high)
+  new_key = dataclasses.replace(state, ref=desc.copy(), ref_pending=True)   # ref: the key frame, until a reference
   if state.low.n == 0:
-    return True, dataclasses.replace(state, ref_pending=True)
-  if state.ref_pending or state.ref is None:   # None: the first frames were forced non-key frames
+    return True, new_key
+  if state.ref is None:   # the first frames were forced non-key frames
     return False, dataclasses.replace(state, ref=desc.copy(), ref_pending=False)
   if float(desc @ state.ref) < params.beta:
-    return True, dataclasses.replace(state, ref_pending=True)
+    return True, new_key
+  if state.ref_pending:
+    return False, dataclasses.replace(state, ref=desc.copy(), ref_pending=False)
   return False, state
 
 
@@ -261,7 +270,7 @@ def _insert_centred(params, state, low, high, t: int, image, keyframe) -> Detect
   if keyframe is None:
     keyframe, state = _is_keyframe(params, state, low, high)
   elif keyframe:
-    state = dataclasses.replace(state, ref_pending=True)
+    state = dataclasses.replace(state, ref=_keyframe_desc(params, low, high).copy(), ref_pending=True)
   changes = {"low": state.low.append(low), "t": state.t.append(t),
              "images": state.images.append(image if params.geometric else None)}
   if params.mode == "sequence" and params.sequence == 0 and n >= sequence.CHANGE_LAG:
