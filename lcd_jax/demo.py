@@ -2,9 +2,10 @@
 
 Trains the general place descriptor (`configs/general_siamese.py`: a Siamese triplet
 embedding fused with HOG, whitened) on three procedural worlds (seeds 1-3), then scores
-it per PROTOCOL.md on a world it has never seen (seed 0) beside the classic baselines,
-each also after sequence matching and geometric re-ranking (`lcd eval --seq 15 --verify 5`),
-streams that world through the online detector with its calibrated threshold, and
+it per PROTOCOL.md on a world it has never seen (seed 0) beside the classic baselines (HOG
+also after shift search, sequence matching and geometric re-ranking, the detector's stages:
+`lcd eval --seq 15 --verify 5 --shift 2`), streams that world through the online detector
+with its calibrated threshold, and
 corrects the world's drifting odometry with the loops it reported (`lcd slam`).
 Writes into the workdir: `model/` (the training workdir), `eval.json` with `eval_pr.png`
 and `eval_similarity.png`, `world_frames.png` / `world_gt.png`, and `slam/` (trajectories,
@@ -54,14 +55,14 @@ def run_demo(workdir: str = "runs/demo", *, steps: int | None = None, train_spec
   dataset = load_dataset(eval_spec)
   methods = {"model": runner.model_method(model)}
   methods.update({b: runner.baseline_method(b) for b in baselines})
-  # Sequence matching and verification for the model and the strongest baseline (the ORB checks
-  # take ~30 s a method here).
-  report = runner.evaluate(dataset, methods, stages=stages, staged_methods=("model", "hog"))
+  # The detector's stages offline for the strongest baseline only: the model's row with them
+  # repeats the detector's row (README) and takes a minute.
+  report = runner.evaluate(dataset, methods, stages=stages, staged_methods=("hog",))
   written = [os.path.join(workdir, n) for n in ("world_frames.png", "world_gt.png")]
   if detector:
     print("demo: 4/5 streaming it through the online detector")
     row, ranking, result = detector_row(model, model_dir, dataset)
-    report.summary["rows"].insert(2, row)
+    report.summary["rows"].insert(1, row)
     # Its PR curve beside the others, with the point its calibrated threshold picks.
     report.metrics["detector"] = {**ranking, "operating_point": (row["recall"], row["precision"])}
     print("demo: 5/5 correcting the drifting odometry with the detected loops (lcd slam)")
