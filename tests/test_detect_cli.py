@@ -13,7 +13,7 @@ import pytest
 
 from lcd_jax.cli import main
 from lcd_jax.detector.config import default_config
-from lcd_jax.eval import sequence
+from lcd_jax.detector import auto_length
 from tests.conftest import tiny_ae_config
 
 WORLD = "synthetic:frames=240,blocks=2,loops=1,speed=0.5,size=32x64,exclude=20"
@@ -158,7 +158,7 @@ def test_detect_matches_single_frames_on_unordered_data(workdir, tmp_path, capsy
   assert UNORDERED in capsys.readouterr().err
   main(["detect", "--workdir", workdir, "--dataset", WORLD, "--json", js, "--threshold", "-100", "--no-progress"])
   row = json.load(open(js))["rows"][0]
-  assert row["sequence"] in sequence.AUTO_LENGTHS and row["sequence_skipped"] is None
+  assert row["sequence"] in auto_length.AUTO_LENGTHS and row["sequence_skipped"] is None
   assert row["n_declared"] == 240 - first_sequence_query(row["sequence"])
 
 

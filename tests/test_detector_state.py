@@ -11,7 +11,7 @@ import pytest
 
 from lcd_jax.detector import LoopDetector
 from lcd_jax.errors import LcdError
-from lcd_jax.eval import sequence
+from lcd_jax.detector import auto_length
 from lcd_jax.detector import mapstore
 from lcd_jax.detector import state as S
 from tests.test_detector import ROUTE_CFG, _revisited_route, encoder, make  # noqa: F401 (fixture)
@@ -104,7 +104,7 @@ def test_state_survives_the_map_arrays(encoder):
   header, arrays = mapstore.to_arrays(a)
   assert arrays["high"].dtype == np.int8 and arrays["high_scales"].shape == (a.n_keyframes,)
   assert len(arrays["rows_sequence_lengths"]) == params.history_length
-  assert len(header["change_1"]) == len(header["change_lag"]) == 40 - sequence.CHANGE_LAG   # picks the length
+  assert len(header["change_1"]) == len(header["change_lag"]) == 40 - auto_length.CHANGE_LAG   # picks the length
   c = mapstore.from_arrays(params, header, arrays, "mem", *encoder.dims)
   for i in range(40, 60):
     a, la = S.add(params, a, lows[i], highs[i], t=i)
@@ -203,14 +203,14 @@ def test_auto_length_follows_how_fast_the_frames_change():
     return state, lengths
 
   dense, lengths = stream(route[:120], params)
-  assert S.sequence_length(params, dense) == sequence.AUTO_LENGTHS[0] == lengths[-1]
-  assert len(dense.change_1) == sequence.CHANGE_FRAMES
+  assert S.sequence_length(params, dense) == auto_length.AUTO_LENGTHS[0] == lengths[-1]
+  assert len(dense.change_1) == auto_length.CHANGE_FRAMES
   sparse, lengths = stream(route[::8], params)
-  assert S.sequence_length(params, sparse) == sequence.AUTO_LENGTHS[-1] == lengths[-1]
+  assert S.sequence_length(params, sparse) == auto_length.AUTO_LENGTHS[-1] == lengths[-1]
   fixed = S.DetectorParams.of(_with(c, sequence=8))
   state, lengths = stream(route[::8], fixed)
   assert set(lengths) == {8} and state.change_1 == ()
-  assert S.sequence_length(params, S.empty(params, 16, 16), in_sequence=False) == sequence.AUTO_LENGTHS[0]
+  assert S.sequence_length(params, S.empty(params, 16, 16), in_sequence=False) == auto_length.AUTO_LENGTHS[0]
 
 
 def _with(config, **changes):
@@ -236,6 +236,6 @@ def test_a_camera_that_idles_first_gets_its_length_once_it_moves():
   for i, z in enumerate(np.concatenate([idle, route])):
     state, _ = S.add(params, state, z / np.linalg.norm(z), z / np.linalg.norm(z), t=i)
     if i == len(idle) - 1:
-      assert S.sequence_length(params, state) == sequence.AUTO_LENGTHS[-1]
-  assert S.sequence_length(params, state) == sequence.AUTO_LENGTHS[0]
-  assert len(state.change_1) == len(state.change_lag) == sequence.CHANGE_FRAMES
+      assert S.sequence_length(params, state) == auto_length.AUTO_LENGTHS[-1]
+  assert S.sequence_length(params, state) == auto_length.AUTO_LENGTHS[0]
+  assert len(state.change_1) == len(state.change_lag) == auto_length.CHANGE_FRAMES

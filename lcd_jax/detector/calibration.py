@@ -24,7 +24,7 @@ from lcd_jax.detector.detector import LoopDetector
 from lcd_jax.detector.encoder import FeatureEncoder
 from lcd_jax.detector.evaluate import calibration_frames, process_sequence
 from lcd_jax.errors import LcdError, require
-from lcd_jax.eval import sequence
+from lcd_jax.detector import auto_length
 from lcd_jax.eval.protocol import true_positive_mask
 from lcd_jax.io_utils import atomic_write_json
 
@@ -38,7 +38,7 @@ KEYS = ("mode", "sequence", "verify_top_k", "verify_weight", "size_correction", 
 def _settings(config) -> dict:
   out = {**{k: config[k] for k in KEYS}, "geometric": bool(config.geometric.enabled)}
   if int(config.sequence) == 0:   # the automatic rule's constants: a changed rule refits the threshold
-    out["auto_length"] = [list(sequence.AUTO_LENGTHS), list(sequence.AUTO_BOUNDS), sequence.CHANGE_FRAMES]
+    out["auto_length"] = [list(auto_length.AUTO_LENGTHS), list(auto_length.AUTO_BOUNDS), auto_length.CHANGE_FRAMES]
   return out
 
 

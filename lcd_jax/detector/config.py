@@ -19,7 +19,7 @@ def default_config() -> ml_collections.ConfigDict:
   # `sequence` (or the automatic number of) queries (eval/sequence.py), + verify_weight x inliers / (inliers + min_inliers) for the
   # best of its top `verify_top_k` candidates (geometry.py); a loop when score >= threshold.
   c.sequence = 0              # queries; 0 = auto: in-sequence 15, 8 or 5 as neighbouring frames change slowly or
-                               # fast (sequence.auto_length: 15 suits video rates, 5 frames 8x further apart; worlds
+                               # fast (detector/auto_length.py: 15 suits video rates, 5 frames 8x further apart; worlds
                                # 4 and 6, experiments/), across traversals 15 (best on Nordland val)
   c.verify_top_k = 5
   c.verify_weight = 2.0

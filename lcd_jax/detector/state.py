@@ -28,6 +28,7 @@ import numpy as np
 
 from lcd_jax import geometry
 from lcd_jax.errors import require
+from lcd_jax.detector import auto_length
 from lcd_jax.eval import sequence, shifts
 from lcd_jax.index import dequantize, quantize
 
@@ -97,7 +98,7 @@ class DetectorParams:
   keyframe_feature: str
   center: str
   center_frames: int
-  sequence: int                        # queries per trajectory; 0 = chosen from the stream (sequence.auto_length)
+  sequence: int                        # queries per trajectory; 0 = chosen from the stream (auto_length.auto_length)
   verify_top_k: int
   verify_weight: float
   threshold: float
@@ -124,7 +125,7 @@ class DetectorParams:
   @property
   def history_length(self) -> int:
     """Standardised rows kept: as many as the longest trajectory may use."""
-    return self.sequence if self.sequence > 0 else max(sequence.AUTO_LENGTHS)
+    return self.sequence if self.sequence > 0 else max(auto_length.AUTO_LENGTHS)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -156,7 +157,7 @@ class DetectorState:
   mu: tuple | None = None              # (mu_low, mu_high) features are centred on (center = mean)
   pending: tuple = ()                  # warm-up frames, until the mean is known
   change_1: tuple = ()                 # sequence = 0: the last frames' cosine distances to the previous frame
-  change_lag: tuple = ()               # ... and to the frame sequence.CHANGE_LAG back
+  change_lag: tuple = ()               # ... and to the frame auto_length.CHANGE_LAG back
 
   @property
   def n_frames(self) -> int:
@@ -273,10 +274,10 @@ def _insert_centred(params, state, low, high, t: int, image, keyframe) -> Detect
     state = dataclasses.replace(state, ref=_keyframe_desc(params, low, high).copy(), ref_pending=True)
   changes = {"low": state.low.append(low), "t": state.t.append(t),
              "images": state.images.append(image if params.geometric else None)}
-  if params.mode == "sequence" and params.sequence == 0 and n >= sequence.CHANGE_LAG:
-    keep = sequence.CHANGE_FRAMES - 1   # the last frames' changes: a camera that idles, then drives, is re-read
+  if params.mode == "sequence" and params.sequence == 0 and n >= auto_length.CHANGE_LAG:
+    keep = auto_length.CHANGE_FRAMES - 1   # the last frames' changes: a camera that idles, then drives, is re-read
     changes.update(change_1=state.change_1[-keep:] + (1.0 - float(low @ state.low.view[n - 1]),),
-                   change_lag=state.change_lag[-keep:] + (1.0 - float(low @ state.low.view[n - sequence.CHANGE_LAG]),))
+                   change_lag=state.change_lag[-keep:] + (1.0 - float(low @ state.low.view[n - auto_length.CHANGE_LAG]),))
   if keyframe:
     stored, scale = quantize(high[None], params.high_dtype)
     changes.update(keyframes=state.keyframes.append(n), high=state.high.extend(stored))
@@ -313,7 +314,7 @@ def sequence_length(params: DetectorParams, state: DetectorState, in_sequence: b
   """Queries per trajectory now: the config's, or (sequence = 0) the one the stream's last frames pick."""
   if params.sequence > 0:
     return params.sequence
-  return sequence.auto_length(sequence.change_ratio(state.change_1, state.change_lag), in_sequence=in_sequence)
+  return auto_length.auto_length(auto_length.change_ratio(state.change_1, state.change_lag), in_sequence=in_sequence)
 
 
 @functools.lru_cache(maxsize=None)
