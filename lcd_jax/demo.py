@@ -56,7 +56,7 @@ def run_demo(workdir: str = "runs/demo", *, steps: int | None = None, train_spec
   methods = {"model": runner.model_method(model)}
   methods.update({b: runner.baseline_method(b) for b in baselines})
   # The detector's stages offline for the strongest baseline only: the model's row with them
-  # repeats the detector's row (README) and takes a minute.
+  # nearly repeats the detector's (the same R@1; README) and takes a minute.
   report = runner.evaluate(dataset, methods, stages=stages, staged_methods=("hog",))
   written = [os.path.join(workdir, n) for n in ("world_frames.png", "world_gt.png")]
   if detector:

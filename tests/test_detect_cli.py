@@ -81,7 +81,7 @@ def test_detect_on_an_image_folder_and_errors(workdir, tmp_path, capsys):
              "--mode", "two_tier", "--alpha", "0.9", "--gamma", "0.99", "--consistency", "1", "--no-progress"])
   assert rc == 0
   body = read_csv(out)[1:]
-  # Only key frames are reachable through Data(H): here every other frame (random images).
+  # Every frame is a key frame here (random images, each unlike the one before): a query finds its own image.
   assert len(body) >= 10 and all((int(q) - int(m)) % 6 == 0 for q, m, _, _ in body)
   capsys.readouterr()
   rc = main(["detect", "--workdir", workdir, "--images", str(folder), "--json", str(tmp_path / "x.json"),

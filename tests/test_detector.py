@@ -82,6 +82,20 @@ def test_keyframe_rule_follows_seed_001(encoder):
   assert len(det) == 12
 
 
+def test_a_forced_key_frame_is_what_the_next_frame_is_compared_with(encoder):
+  d_low, d_high = encoder.dims
+  det = make(encoder, beta=0.5)
+  h = basis(d_high, 0)
+  a, b = basis(d_low, 0), basis(d_low, 1)
+  det.insert_features(a, h)                  # 0: first frame -> key frame
+  det.insert_features(a, h)                  # 1: reference (a)
+  det.insert_features(b, h, keyframe=True)   # 2: forced key frame (b)
+  det.insert_features(a, h)                  # 3: sim 0 to key frame 2 -> key frame
+  det.insert_features(a, h)                  # 4: reference (a)
+  det.insert_features(a, h)                  # 5: sim 1 -> no
+  np.testing.assert_array_equal(det.keyframes, [0, 2, 3])
+
+
 def test_centring_warmup_holds_frames_until_the_mean_is_known(encoder):
   d_low, d_high = encoder.dims
   rng = np.random.default_rng(5)
@@ -366,6 +380,30 @@ def test_data_h_storage_dtype_and_maps_across_dtypes_and_versions(encoder, tmp_p
   np.savez(path, header=np.array(json.dumps(header)), **arrays)
   with pytest.raises(LcdError, match="no per-row scales"):
     load_map(path, encoder)
+
+
+def test_a_version_2_map_pending_a_reference_compares_with_its_key_frame(encoder, tmp_path):
+  """Version 2 kept the previous reference while one was pending; it loads with the key frame's row."""
+  import json
+  d_low, d_high = encoder.dims
+  h = basis(d_high, 0)
+  a, b = basis(d_low, 0), basis(d_low, 1)
+  det = make(encoder, beta=0.5)
+  for lo in (a, a, b):                       # key frame, reference, key frame: a reference is pending
+    det.insert_features(lo, h)
+  path = str(tmp_path / "map.npz")
+  det.save(path)
+  with np.load(path) as z:
+    arrays = {k: z[k] for k in z.files}
+  header = json.loads(str(arrays.pop("header")))
+  assert header["version"] == 3 and header["ref_pending"]
+  np.testing.assert_allclose(arrays["ref"], b, atol=1e-6)
+  header["version"], arrays["ref"] = 2, a    # what version 2 wrote: the reference before
+  np.savez(path, header=np.array(json.dumps(header)), **arrays)
+  old = load_map(path, encoder)
+  np.testing.assert_allclose(old.state.ref, b, atol=1e-6)
+  old.insert_features(a, h)                  # sim 0 to key frame 2 -> key frame
+  np.testing.assert_array_equal(old.keyframes, [0, 2, 3])
 
 
 def test_save_during_warmup_keeps_the_held_back_frames(encoder, tmp_path):

@@ -45,7 +45,7 @@ def add_arguments(p):
   p.add_argument("--json", dest="json_path", help="write PROTOCOL.md metrics here (needs ground truth)")
   p.add_argument("--config", help="detector config file with get_config() (default: configs/detector.py defaults)")
   p.add_argument("--alpha", type=float, help="Data(H) threshold (key-frame ranges)")
-  p.add_argument("--beta", type=float, help="key-frame threshold (similarity to the reference frame)")
+  p.add_argument("--beta", type=float, help="key-frame threshold (similarity to the reference frame, or for the frame after a key frame to that key frame)")
   p.add_argument("--gamma", type=float, help="Data(L) threshold (loop acceptance)")
   p.add_argument("--exclude", type=int, help="exclusion window in frames (default: the dataset's, else the config's)")
   p.add_argument("--consistency", type=int, help="k consecutive agreeing detections before a loop is reported")

@@ -32,7 +32,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.size_correction = True     # minus the expected best of N unrelated candidates (the sequence row's spread x
                                # sqrt(2 ln N)), so a threshold fitted on short sequences holds on long ones
   c.alpha = 0.0                # Data(H): a key frame whose Data(H) similarity >= alpha opens its frame range
-  c.beta = 0.6                 # key frames: a frame whose similarity to the reference frame < beta is a new key frame
+  c.beta = 0.6                 # key frames: a frame whose similarity to the reference frame (for the frame after a key
+                               # frame: to that key frame) < beta is a new key frame
   c.gamma = 0.4                # Data(L): a frame of an open range with low-dim similarity >= gamma is a loop
                                # (whitened models, model.whiten=pairs, score true revisits lower: ~0.2 suits
                                # them, e.g. Nordland R@1 0.138 vs 0.037 at 0.4; experiments/2026-12-13_results.md)

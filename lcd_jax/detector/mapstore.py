@@ -7,7 +7,10 @@ reference descriptor, warm-up frames, the last queries' sequence rows, the last 
 (which pick the sequence length), the frames kept for
 geometric verification and the motion masker's previous frame. `to_arrays` / `from_arrays`
 are the state <-> file mapping. Data(H) is saved in the index's storage dtype (int8 rows with their
-scales by default: version 2; version 1 maps held float32 and still load). Written
+scales by default: version 2; version 1 maps held float32 and still load). While a reference is
+pending, the reference slot holds the last key frame's descriptor (version 3); earlier maps held
+the previous reference there, and load with the key frame's Data(L) row instead (exact for
+`keyframe_feature = low`). Written
 with `lcd_jax.io_utils.atomic_save_npz` (temp file + os.replace), so a crash during
 a save leaves the previous map intact.
 """
@@ -25,8 +28,8 @@ from lcd_jax.errors import LcdError, require
 from lcd_jax.index import dequantize, quantize
 
 FORMAT = "lcd_jax.detector_map"
-VERSION = 2
-READABLE_VERSIONS = (1, 2)
+VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 
 
 def write_map(path: str, header: dict, arrays: dict) -> None:
@@ -137,4 +140,6 @@ def from_arrays(params: det_state.DetectorParams, header: dict, arrays: dict, pa
       change_lag=tuple(float(v) for v in header.get("change_lag", ())), **histories)
   if "mu_low" in arrays:
     state = det_state.with_center(state, arrays["mu_low"], arrays["mu_high"])
+  if header.get("version", VERSION) < 3 and state.ref_pending and k and params.keyframe_feature == "low":
+    state = dataclasses.replace(state, ref=np.array(state.low.view[int(kf[-1])]))   # what version 3 keeps there
   return state
