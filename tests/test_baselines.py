@@ -78,8 +78,9 @@ def test_patchnorm_sad_and_cosine():
   unit = pn / np.linalg.norm(pn, axis=1, keepdims=True)
   np.testing.assert_allclose(Sc, unit @ unit.T, rtol=1e-4, atol=1e-5)
   np.testing.assert_allclose(np.diag(Sc), 1.0, atol=1e-5)
-  centred = B.centred_on_own_mean(unit)   # across traversals, by default, each centred on its own mean
-  np.testing.assert_allclose(B.PatchNorm().similarity(ds), centred @ centred.T, rtol=1e-4, atol=1e-5)
+  mu_db, mu_q = B.traversal_means(unit, unit)   # across traversals, by default, each centred on its mean
+  centred_q, centred_db = B.l2_normalize(unit - mu_q), B.l2_normalize(unit - mu_db)
+  np.testing.assert_allclose(B.PatchNorm().similarity(ds), centred_q @ centred_db.T, rtol=1e-4, atol=1e-5)
   with pytest.raises(LcdError, match="metric"):
     B.PatchNorm(metric="l2")
 

@@ -324,6 +324,27 @@ class _PixelModel:
     return za @ zb.T
 
 
+def test_traversal_means_shrink_a_few_frames_towards_the_pooled_mean():
+  """Large traversals are centred on their own means; a traversal of a few frames on a mean pulled
+  towards both traversals' pooled one, so that two queries do not become each other's opposites."""
+  from lcd_jax.eval import baselines
+  rng = np.random.default_rng(0)
+  db, q = rng.normal(0, 1, (5000, 6)), rng.normal(3, 1, (4000, 6))
+  mu_db, mu_q = baselines.traversal_means(db, q)
+  np.testing.assert_allclose(mu_db, db.mean(0), atol=0.01)
+  np.testing.assert_allclose(mu_q, q.mean(0), atol=0.01)
+  two = q[:2]
+  mu_db, mu_q = baselines.traversal_means(db, two, prior=10)
+  pooled = (5000 * db.mean(0) + two.sum(0)) / 5002
+  np.testing.assert_allclose(mu_q, (two.sum(0) + 10 * pooled) / 12, rtol=1e-5)
+  c = baselines.l2_normalize((two - mu_q).astype(np.float32))
+  assert float(c[0] @ c[1]) > -0.99   # on their own mean the two would be exact opposites
+  own = baselines.l2_normalize((two - two.mean(0)).astype(np.float32))
+  np.testing.assert_allclose(float(own[0] @ own[1]), -1.0, atol=1e-5)
+  mu_db, mu_q = baselines.traversal_means(db, q[:1])   # one query is centred too, on a mean near the database's
+  assert np.linalg.norm(mu_q - db.mean(0)) < np.linalg.norm(q[0] - db.mean(0))
+
+
 def test_model_rows_centre_each_traversal_on_its_own_mean():
   """Across traversals the model's (and the cosine baselines') descriptors are centred per traversal:
   a brightness pattern that the whole query traversal shares (a season, the night) no longer
@@ -345,9 +366,10 @@ def test_model_rows_centre_each_traversal_on_its_own_mean():
   # Shift search's copies and the per-query timer centre queries as `similarity` does.
   np.testing.assert_allclose(method.against(ds)(ds.queries), centred, atol=1e-5)
   assert method.query_timer(ds)(3) == 3
-  z = _PixelModel().describe(ds.queries)
-  np.testing.assert_allclose(baselines.centred_on_own_mean(z + 0.3), baselines.centred_on_own_mean(z), atol=1e-5)
-  np.testing.assert_allclose(np.linalg.norm(baselines.centred_on_own_mean(z), axis=1), 1.0, atol=1e-5)
+  z_db, z_q = _PixelModel().describe(ds.frames), _PixelModel().describe(ds.queries)
+  moved = baselines.traversal_means(z_db + 0.3, z_q + 0.3)   # a constant on both sides changes nothing
+  for m0, m1, z in zip(baselines.traversal_means(z_db, z_q), moved, (z_db, z_q)):
+    np.testing.assert_allclose(z + 0.3 - m1, z - m0, atol=1e-5)
   # The cosine baselines do the same; patchnorm's SAD (SeqSLAM's difference) compares as it describes.
   raw = baselines.make_baseline("raw")
   assert r_at_1(raw.similarity(ds)) == 1.0

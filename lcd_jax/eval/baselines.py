@@ -16,7 +16,7 @@ which prepares the database and returns `step(i)`: the work of one query
 
 Images larger than a baseline's pixel budget are area-downsampled first
 (aspect kept); Nordland's 64x32 frames are used as they are. Across traversals the cosine
-baselines centre each traversal on its own mean (`centred_on_own_mean`; `centre=False`: as published).
+baselines centre each traversal on its own mean (`traversal_means`; `centre=False`: as published).
 """
 
 from __future__ import annotations
@@ -63,25 +63,36 @@ def l2_normalize(x_NxF: np.ndarray) -> np.ndarray:
   return x_NxF / np.where(n > 0, n, 1.0)  # an all-zero descriptor stays zero: similarity 0 with everything
 
 
-def centred_on_own_mean(z_NxF: np.ndarray) -> np.ndarray:
-  """Descriptors of one traversal minus their mean, re-normalised: what a condition (night, winter)
-  adds to every frame alike is removed before frames of two conditions are compared. Label-free.
-  Across traversals the model and the cosine baselines apply it to each traversal
-  (experiments/2026-12-22_sequence_length_from_the_stream.md)."""
-  z = np.asarray(z_NxF, np.float32)
-  return l2_normalize(z - z.mean(axis=0, keepdims=True)) if len(z) > 1 else z
+MEAN_PRIOR_FRAMES = 10   # see traversal_means
+
+
+def traversal_means(z_db_NxF: np.ndarray, z_q_MxF: np.ndarray,
+                    prior: int = MEAN_PRIOR_FRAMES) -> tuple[np.ndarray, np.ndarray]:
+  """(database mean, query mean) that two traversals' descriptors are centred on before they are
+  compared: what a condition (night, winter) adds to every frame alike is removed. Label-free.
+  Each is its traversal's own mean shrunk towards the two traversals' pooled mean with the weight
+  of `prior` frames, for a few frames' own mean is mostly those frames (two queries centred on
+  theirs are each other's opposites). The real-data model on SPED val, 2 queries drawn 30 times:
+  R@1 0.567 on their own mean, 0.733 shrunk, 0.683 uncentred; all 121: 0.777, 0.777, 0.744
+  (experiments/2026-12-22_two_tier_key_frames_demo_and_test_time.md)."""
+  z_db, z_q = np.asarray(z_db_NxF, np.float32), np.asarray(z_q_MxF, np.float32)
+  n, m = len(z_db), len(z_q)
+  mu_db, mu_q = z_db.mean(axis=0), z_q.mean(axis=0)
+  pooled = (n * mu_db + m * mu_q) / (n + m)
+  return (n * mu_db + prior * pooled) / (n + prior), (m * mu_q + prior * pooled) / (m + prior)
 
 
 def centred_traversals(describe: Callable, dataset: Dataset, centre: bool,
                        z_queries: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
   """(database descriptors as compared, the mean to centre query descriptors on, or None): across
-  traversals and with `centre`, the database centred on its own mean and the queries' mean.
-  z_queries: the queries' descriptors, when already described."""
+  traversals and with `centre`, the database centred on its mean and the queries' mean
+  (`traversal_means`). z_queries: the queries' descriptors, when already described."""
   db = describe(dataset.frames)
-  if not (centre and dataset.protocol == CROSS_TRAVERSAL and len(db) > 1 and len(dataset.queries) > 1):
+  if not (centre and dataset.protocol == CROSS_TRAVERSAL and len(db) and len(dataset.queries)):
     return db, None
   z_q = describe(dataset.queries) if z_queries is None else z_queries
-  return centred_on_own_mean(db), np.asarray(z_q, np.float32).mean(axis=0)
+  mu_db, mu_q = traversal_means(db, z_q)
+  return l2_normalize(np.asarray(db, np.float32) - mu_db), mu_q
 
 
 def centred_queries(z_MxF: np.ndarray, mu: np.ndarray | None) -> np.ndarray:
@@ -158,7 +169,7 @@ def l1_distances(a_MxP: np.ndarray, b_NxP: np.ndarray, chunk: int = 256) -> np.n
 
 class Baseline:
   """describe + compare; `similarity` and `query_timer` derive from them. Methods compared by
-  cosine centre each traversal on its own mean across traversals (`centred_on_own_mean`)."""
+  cosine centre each traversal on its own mean across traversals (`traversal_means`)."""
   name = "baseline"
   sequential = False   # True for a sequence matcher itself (`lcd eval --seq` is not applied on top)
 

@@ -47,7 +47,7 @@ def model_method(model, name: str = "model", batch_size: int = 256) -> Method:
   """A trained model (`lcd_jax.api.Model`): S = model.similarity(describe(queries), describe(db)).
 
   Across traversals each traversal's descriptors are centred on their own mean and re-normalised
-  first (`baselines.centred_on_own_mean`), unless the model compares them with a learned pair head
+  first (`baselines.traversal_means`), unless the model compares them with a learned pair head
   (concat) or a learned metric (mahalanobis). Real-data model, held-out fifths, R@1: Nordland 0.565 -> 0.597, SPED 0.744 -> 0.777."""
   module = getattr(model, "module", None)
   centre = getattr(module, "head", None) != "concat" and getattr(module, "distance", "cosine") != "mahalanobis"
