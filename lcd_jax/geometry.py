@@ -141,13 +141,19 @@ class Verifier:
     return self._inliers[key]
 
 
+# What a full inlier score adds to a standardised score (z-units). 3 rather than 2: AP +0.003 to
+# +0.04 on same-condition streams, SPED val and the procedural worlds; 4 lost R@1 on SPED
+# (experiments/2026-12-22_two_tier_key_frames_demo_and_test_time.md).
+VERIFY_WEIGHT = 3.0
+
+
 def inlier_score(inliers: int, params: GeometricParams = GeometricParams()) -> float:
   """Inliers as a confidence in [0, 1): 0 at none, 0.5 at min_inliers (saturating)."""
   return float(inliers) / (float(inliers) + float(params.min_inliers))
 
 
 def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *, k: int = 5,
-           weight: float = 2.0, params: GeometricParams = GeometricParams(), progress: bool = False,
+           weight: float = VERIFY_WEIGHT, params: GeometricParams = GeometricParams(), progress: bool = False,
            workers: int | None = None, verifier: Verifier | None = None):
   """Each query's top-k candidates of S (-inf = not allowed) re-scored by geometry.
 

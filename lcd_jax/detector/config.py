@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import ml_collections
 
+from lcd_jax import geometry
+
 
 def default_config() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
@@ -22,7 +24,7 @@ def default_config() -> ml_collections.ConfigDict:
                                # fast (detector/auto_length.py: 15 suits video rates, 5 frames 8x further apart; worlds
                                # 4 and 6, experiments/), across traversals 15 (best on Nordland val)
   c.verify_top_k = 5
-  c.verify_weight = 2.0
+  c.verify_weight = geometry.VERIFY_WEIGHT   # z-units that a full inlier score adds
   c.threshold = 2.5            # z-units; `lcd detect` uses the model's calibrated one (detector_calibration.json)
   c.shift_steps = 2            # mode = sequence: each query is also matched slid sideways by up to this many
                                # steps each way, the best kept less a penalty (eval/shifts.py; 0 = off): world 4

@@ -141,7 +141,7 @@ class Stages:
   of each query's top `verify` candidates (0 = off)."""
   seq: int = 1
   verify: int = 0
-  verify_weight: float = 2.0
+  verify_weight: float = geometry.VERIFY_WEIGHT
   size_correction: bool = True
   shift: int = 0
 
