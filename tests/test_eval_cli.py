@@ -345,6 +345,38 @@ def test_traversal_means_shrink_a_few_frames_towards_the_pooled_mean():
   assert np.linalg.norm(mu_q - db.mean(0)) < np.linalg.norm(q[0] - db.mean(0))
 
 
+def test_a_few_queries_are_centred_and_one_frame_against_one_is_not():
+  """Two queries against a database: centred on the shrunk means (on their own mean the two would
+  be each other's opposites), every score finite and the same through `against` and `similarity`.
+  One frame against one: fewer frames than the prior, so compared as described (centring both on
+  their pooled mean would make every score -1)."""
+  from lcd_jax.data.dataset import CROSS_TRAVERSAL, Dataset
+  from lcd_jax.errors import LcdError
+  from lcd_jax.eval import baselines
+  rng = np.random.default_rng(1)
+  places = 100 + rng.normal(0, 4, (30, 8, 12))
+  condition = rng.uniform(0, 120, (8, 12))
+  queries = np.clip(places[[3, 17]] + condition + rng.normal(0, 2, (2, 8, 12)), 0, 255).astype(np.uint8)
+  gt = np.zeros((2, 30), bool)
+  gt[0, 3] = gt[1, 17] = True
+  ds = Dataset("two", CROSS_TRAVERSAL, places.astype(np.uint8), gt=gt, queries=queries)
+  raw = baselines.make_baseline("raw")
+  S = raw.similarity(ds)
+  z_db, z_q = raw.describe(ds.frames), raw.describe(ds.queries)
+  mu_db, mu_q = baselines.traversal_means(z_db, z_q)
+  expected = baselines.l2_normalize(z_q - mu_q) @ baselines.l2_normalize(z_db - mu_db).T
+  assert np.isfinite(S).all()
+  np.testing.assert_allclose(S, expected, atol=1e-5)
+  np.testing.assert_allclose(raw.against(ds)(ds.queries), S, atol=1e-5)
+  own = baselines.l2_normalize(z_q - z_q.mean(0))
+  assert float(own[0] @ own[1]) < -0.99 < float(baselines.l2_normalize(z_q - mu_q)[0] @ baselines.l2_normalize(z_q - mu_q)[1])
+  one = Dataset("one", CROSS_TRAVERSAL, places[3:4].astype(np.uint8), gt=np.ones((1, 1), bool), queries=queries[:1])
+  np.testing.assert_allclose(raw.similarity(one), raw.similarity(one, centre=False), atol=1e-6)
+  assert float(raw.similarity(one)[0, 0]) > -0.99
+  with pytest.raises(LcdError, match="at least one"):
+    baselines.traversal_means(np.zeros((0, 4)), np.ones((2, 4)))
+
+
 def test_model_rows_centre_each_traversal_on_its_own_mean():
   """Across traversals the model's (and the cosine baselines') descriptors are centred per traversal:
   a brightness pattern that the whole query traversal shares (a season, the night) no longer

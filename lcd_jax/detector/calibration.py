@@ -29,7 +29,7 @@ from lcd_jax.eval.protocol import true_positive_mask
 from lcd_jax.io_utils import atomic_write_json
 
 FILE = "detector_calibration.json"
-QUANTILE = 0.995      # on world 4, 15-query sequences: precision 0.974 at recall 0.261 (0.99: 0.935 at 0.318)
+QUANTILE = 0.995      # the demo's model on world 4: precision 0.987 at recall 0.255 (at weight 2, 0.99: 0.935 at 0.318)
 MAX_QUERIES = 1500    # per dataset part: enough for a 0.5% quantile, a few seconds each
 KEYS = ("mode", "sequence", "verify_top_k", "verify_weight", "size_correction", "shift_steps", "shift_fraction",
         "shift_penalty", "center", "mask", "fill")

@@ -77,6 +77,7 @@ def traversal_means(z_db_NxF: np.ndarray, z_q_MxF: np.ndarray,
   (experiments/2026-12-22_two_tier_key_frames_demo_and_test_time.md)."""
   z_db, z_q = np.asarray(z_db_NxF, np.float32), np.asarray(z_q_MxF, np.float32)
   n, m = len(z_db), len(z_q)
+  require(n > 0 and m > 0, f"traversal_means: {n} database and {m} query descriptors; both need at least one")
   mu_db, mu_q = z_db.mean(axis=0), z_q.mean(axis=0)
   pooled = (n * mu_db + m * mu_q) / (n + m)
   return (n * mu_db + prior * pooled) / (n + prior), (m * mu_q + prior * pooled) / (m + prior)
@@ -88,7 +89,9 @@ def centred_traversals(describe: Callable, dataset: Dataset, centre: bool,
   traversals and with `centre`, the database centred on its mean and the queries' mean
   (`traversal_means`). z_queries: the queries' descriptors, when already described."""
   db = describe(dataset.frames)
-  if not (centre and dataset.protocol == CROSS_TRAVERSAL and len(db) and len(dataset.queries)):
+  # Fewer frames than the prior in all: both means are nearly the pooled one, and centring on it
+  # would push the two sides apart (one frame against one: every score -1).
+  if not (centre and dataset.protocol == CROSS_TRAVERSAL and len(db) + len(dataset.queries) > MEAN_PRIOR_FRAMES):
     return db, None
   z_q = describe(dataset.queries) if z_queries is None else z_queries
   mu_db, mu_q = traversal_means(db, z_q)
