@@ -243,20 +243,6 @@ def test_seqslam_query_timer_agrees_with_matrix():
 
 # ---------------------------------------------------------------- bag of words
 
-def test_hamming_kmedians_recovers_clusters():
-  rng = np.random.default_rng(0)
-  centres = rng.integers(0, 2, (4, 256)).astype(np.uint8)
-  members = np.repeat(centres, 50, axis=0)
-  flips = rng.random(members.shape) < 0.05
-  packed = np.packbits(members ^ flips, axis=1)
-  C = B.hamming_kmedians(packed, 4, np.random.default_rng(1))
-  words = B.assign_words(packed, C)
-  for c in range(4):
-    assert len(np.unique(words[c * 50:(c + 1) * 50])) == 1
-  assert len(np.unique(words)) == 4
-  assert np.array_equal(np.sort(np.packbits(centres, axis=1), axis=0), np.sort(C, axis=0))
-
-
 def test_bow_l1_score_identity():
   rng = np.random.default_rng(0)
   a = rng.random((3, 20)) * (rng.random((3, 20)) < 0.3)

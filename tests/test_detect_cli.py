@@ -216,3 +216,34 @@ def test_a_calibration_saved_with_another_quantile_is_refitted(tmp_path, monkeyp
   fixed = config.copy_and_resolve_references()
   fixed.sequence = 15
   assert "auto_length" in calibration._settings(config) and "auto_length" not in calibration._settings(fixed)
+
+
+def test_the_word_vocabulary_is_learnt_once_on_the_training_frames_and_kept(workdir, monkeypatch):
+  """`<workdir>/word_vocabulary.npz` is learnt from the model's training frames, reused while its
+  ORB settings hold, learnt again when they change, and not made for a config without the word row."""
+  from lcd_jax import api, words
+  from lcd_jax.detector import calibration
+  from lcd_jax.data.specs import load_dataset
+  model = api.load(workdir)
+  config = default_config()
+  # This model's 32 x 64 training frames are too small for ORB: no word row, and it says so.
+  assert calibration.vocabulary_for(workdir, model, config, progress=False) is None
+  frames = load_dataset("synthetic:frames=60,size=48x96").frames
+  monkeypatch.setattr(calibration, "calibration_frames", lambda model, spec: frames)
+  fits = []
+  real_fit = words.fit
+  monkeypatch.setattr(words, "fit", lambda *a, **k: fits.append(1) or real_fit(*a, **k))
+  path = os.path.join(workdir, calibration.VOCABULARY_FILE)
+  if os.path.exists(path):
+    os.remove(path)
+  vocab = calibration.vocabulary_for(workdir, model, config, progress=False)
+  assert os.path.exists(path) and len(fits) == 1 and 0 < len(vocab) <= calibration.VOCABULARY_SIZE
+  again = calibration.vocabulary_for(workdir, model, config, progress=False)
+  assert len(fits) == 1 and np.array_equal(again.centres, vocab.centres)
+  other = config.copy_and_resolve_references()
+  other.geometric.n_features = 300
+  calibration.vocabulary_for(workdir, model, other, progress=False)
+  assert len(fits) == 2 and words.load(path).settings["orb"]["n_features"] == 300
+  off = config.copy_and_resolve_references()
+  off.words_weight = 0.0
+  assert calibration.vocabulary_for(workdir, model, off, progress=False) is None

@@ -331,15 +331,21 @@ def storage(ctx: Context) -> dict:
 
 def detector(ctx: Context) -> dict:
   """Online detector, per frame at batch 1 with 10k frames already in the map: p50 / p95 ms of
-  the default pipeline (encode + Data(L) row + sequence score + ORB checks of candidates that can
-  reach the threshold + insert), of seed 001's two-tier and of single-stage search."""
+  the default pipeline (encode + Data(L) row + ORB words and their row, at full weight +
+  sequence score + ORB checks of candidates that can reach the threshold + insert), of seed
+  001's two-tier and of single-stage search."""
+  from lcd_jax import geometry, words
   from lcd_jax.detector.detector import LoopDetector
-  from lcd_jax.detector.latency import measure_latency
+  from lcd_jax.detector.latency import smooth_images, measure_latency
   module, variables = ctx.model()
   n_map, n_queries = (2_000, 40) if ctx.quick else (10_000, 200)
+  vocab_frames = smooth_images(np.random.default_rng(1), 64, IMAGE_SIZE)
+  vocabulary = words.fit([geometry.orb_features(f).descriptors for f in vocab_frames], size=500)
+  full_weight = {"words_agree_low": -1.0, "words_agree_high": 0.0}   # the word row always fused: its whole cost
   out = {}
   for mode in ("sequence", "two_tier", "single"):
-    det = LoopDetector({"mode": mode, "center": "none"}, (module, variables, IMAGE_SIZE))
+    det = LoopDetector({"mode": mode, "center": "none", **(full_weight if mode == "sequence" else {})},
+                       (module, variables, IMAGE_SIZE), vocabulary=vocabulary)
     r = measure_latency(det, n_map=n_map, n_queries=n_queries)
     out[mode] = r
     ctx.log(f"  detector {mode:8s} n_map={n_map:,}: p50 {r['p50_ms']:.2f} ms, p95 {r['p95_ms']:.2f} ms")

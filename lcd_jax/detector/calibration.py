@@ -7,6 +7,12 @@ the validation splits of the datasets the model was trained on, which it has not
 Frames too small to verify (Nordland's 64 x 32) never get the bonus, so they have a
 threshold of their own ("unverified" beside "verified"). Both are stored in
 `<workdir>/detector_calibration.json` with the settings they hold for.
+
+The word row's vocabulary (word_row.py) is learnt on the same training frames that centre the
+features, from the verification's ORB descriptors, and stored beside it in
+`<workdir>/word_vocabulary.npz`. The threshold is fitted without the word row: where the words
+count, a fused row's false peaks are lower than the model's alone (the model's row is heavier-tailed),
+so the threshold is conservative there and exact where the words are silent (seasons, day and night).
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import sys
 
 import numpy as np
 
-from lcd_jax import geometry
+from lcd_jax import geometry, words
 from lcd_jax.data import mixture
 from lcd_jax.data.dataset import IN_SEQUENCE
 from lcd_jax.detector.detector import LoopDetector
@@ -29,6 +35,8 @@ from lcd_jax.eval.protocol import true_positive_mask
 from lcd_jax.io_utils import atomic_write_json
 
 FILE = "detector_calibration.json"
+VOCABULARY_FILE = "word_vocabulary.npz"
+VOCABULARY_SIZE = 500
 QUANTILE = 0.995      # the demo's model on world 4: precision 0.987 at recall 0.255 (at weight 2, 0.99: 0.935 at 0.318)
 MAX_QUERIES = 1500    # per dataset part: enough for a 0.5% quantile, a few seconds each
 KEYS = ("mode", "sequence", "verify_top_k", "verify_weight", "size_correction", "shift_steps", "shift_fraction",
@@ -48,11 +56,45 @@ def _kind(config, image_size) -> str:
   return "verified" if config.geometric.enabled and usable else "unverified"
 
 
+def _vocabulary_settings(model, config) -> dict:
+  orb = geometry.GeometricParams.of(config.geometric)
+  return {"size": VOCABULARY_SIZE, "data": str(model.config.data), "split": str(model.config.split),
+          "orb": {"n_features": orb.n_features, "min_height": orb.min_height}}
+
+
+def vocabulary_for(workdir: str | None, model, config, *, progress: bool = True) -> words.Vocabulary | None:
+  """The word vocabulary of the detector's word row: `<workdir>/word_vocabulary.npz` when it holds
+  for these ORB settings, else learnt now on the model's training frames and written there
+  (atomically). None when the config uses no word row."""
+  if config.mode != "sequence" or float(config.words_weight) <= 0 or not config.geometric.enabled:
+    return None
+  settings = _vocabulary_settings(model, config)
+  path = None if workdir is None else os.path.join(workdir, VOCABULARY_FILE)
+  if path is not None and os.path.exists(path):
+    vocab = words.load(path)
+    if vocab.settings == settings:
+      return vocab
+  frames = calibration_frames(model, "train")
+  params = geometry.GeometricParams.of(config.geometric)
+  frames = [f for f in frames if geometry.usable(f.shape, params)[0]]
+  if not frames:
+    print("detector: the training frames are too small for ORB, so the detector has no word row", file=sys.stderr)
+    return None
+  if progress:
+    print(f"detector: learning {VOCABULARY_SIZE} ORB words on {len(frames)} training frames"
+          + (f" -> {path}" if path else ""), file=sys.stderr)
+  vocab = words.fit([geometry.orb_features(f, params).descriptors for f in frames], size=VOCABULARY_SIZE,
+                    settings=settings)
+  if path is not None:
+    words.save(path, vocab)
+  return vocab
+
+
 def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool = True,
                   encoder: FeatureEncoder | None = None) -> dict:
   """{"thresholds": {kind: T}, "quantile", "n_false": {kind: n}, "data", "settings"} from the
-  model's validation splits (a kind without data is absent). encoder: the model's, if one is
-  compiled already."""
+  model's validation splits (a kind without data is absent), without the word row. encoder: the
+  model's, if one is compiled already."""
   require(0.0 < quantile < 1.0, f"calibration quantile {quantile}: use a value in (0, 1)")
   parts = [ds for ds in mixture.load_parts(model.config.data, split="val") if ds.gt is not None and ds.gt.any()]
   require(len(parts) > 0, f"{model.config.data}: the model's training data has no validation split with loops "
@@ -122,6 +164,7 @@ def make_detector(model, config, *, workdir: str | None = None, threshold: float
   config = config.copy_and_resolve_references()
   source = "config"
   encoder = FeatureEncoder(model)   # compiled once, for the calibration and the detector
+  vocabulary = vocabulary_for(workdir, model, config, progress=progress) if workdir is not None else None
   if config.mode == "sequence":
     if threshold is not None:
       config.threshold, source = float(threshold), "given"
@@ -133,7 +176,7 @@ def make_detector(model, config, *, workdir: str | None = None, threshold: float
       except LcdError as e:   # no held-out data with loops: the config's threshold, and why
         source = f"config ({e})"
         print(f"detector: threshold {float(config.threshold)} from the config: {e}", file=sys.stderr)
-  det = LoopDetector(config, encoder)
+  det = LoopDetector(config, encoder, vocabulary=vocabulary)
   if det.config.center == "mean":
     frames = calibration_frames(model, centre_frames)
     if frames is not None:

@@ -2,8 +2,9 @@
 
 Default (`mode = "sequence"`), per frame: mask dynamic objects, encode, compare the
 descriptor with every frame older than the exclusion window (Data(L)), standardise that
-row, score every candidate by the best straight trajectory through the last `sequence`
-queries' rows (`eval/sequence.py`, the same numbers as `lcd eval --seq`; by default the length
+row (fused with the frame's ORB-word row where the words have agreed with the model on this
+stream: one condition, e.g. indoors; word_row.py), score every candidate by the best straight
+trajectory through the last `sequence` queries' rows (`eval/sequence.py`, the same numbers as `lcd eval --seq`; by default the length
 follows how fast the stream's last 100 frames change), verify the top `verify_top_k` candidates
 with ORB + RANSAC and add `verify_weight` x their inlier score (`geometry.py`); the best is a
 loop when its score reaches `threshold`. Scores are in standard deviations of the query's own
@@ -65,8 +66,9 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from lcd_jax import geometry, words
 from lcd_jax.config_utils import apply_overrides, deep_update
-from lcd_jax.detector import mapstore, masking
+from lcd_jax.detector import mapstore, masking, word_row
 from lcd_jax.detector import state as det_state
 from lcd_jax.detector.config import default_config
 from lcd_jax.detector.encoder import FeatureEncoder
@@ -121,10 +123,13 @@ class LoopDetector:
     `module.features` is used (Data(L) = "low", Data(H) = "high"), compared by
     cosine: a Siamese concat head's learned `compare` is not used.
   masker: overrides `config.mask` with a masker object (see masking.py).
+  vocabulary: ORB words (`lcd_jax.words.Vocabulary`, e.g. `calibration.vocabulary_for(workdir, ...)`)
+    for the word row of mode sequence (word_row.py); None, `words_weight = 0` or geometric
+    verification off: no word row.
   `detector.state` is the `DetectorState` after every frame it has stored.
   """
 
-  def __init__(self, config, model, *, masker=None):
+  def __init__(self, config, model, *, masker=None, vocabulary=None):
     config = _resolve_config(config)
     _check_config(config)
     self.config = ml_collections.FrozenConfigDict(config)
@@ -133,13 +138,15 @@ class LoopDetector:
     self.masker = masker if masker is not None else masking.make_masker(
         self.config.mask, **{k: self.config.motion[k] for k in ("model", "threshold", "scale", "dilate", "min_area")})
     self.geometry_skipped: str | None = None   # why frames were not verified (too small), once known
+    p = self.params
+    self.vocabulary = vocabulary if (p.mode == "sequence" and p.words_weight > 0 and p.geometric) else None
     self.reset()
 
   # ------------------------------------------------------------------ state
 
   def reset(self) -> None:
     """Empties the map (a new run)."""
-    self._set_state(det_state.empty(self.params, *self.encoder.dims))
+    self._set_state(det_state.empty(self.params, *self.encoder.dims, n_words=self.n_words))
     self.masker.reset()
 
   def _set_state(self, state: DetectorState) -> None:
@@ -185,7 +192,8 @@ class LoopDetector:
     d = self._deferred
     if d is not None:
       self._deferred = None
-      self._update(det_state.insert(self.params, self._state, *d))
+      frame, words = d
+      self._update(det_state.insert(self.params, self._state, *frame, words=words))
 
   def __len__(self) -> int:
     return self._state.n_frames + (self._deferred is not None)
@@ -248,9 +256,10 @@ class LoopDetector:
     self._flush()   # the previous frame, while this one encodes
     # The first-stage search is queued behind the encoding, before the features come to the host.
     started = self._start_search(low_d, high_d, len(self) - self.params.exclude)
+    words = self.word_vector(image)   # ORB on the host while the encoder runs
     low, high = to_host(low_d, high_d)
     shifted = self.shifted_descriptors(image)
-    return self._add(low[0], high[0], t, image, started, defer=True, shifted_low=shifted).detection
+    return self._add(low[0], high[0], t, image, started, defer=True, shifted_low=shifted, words=words).detection
 
   def insert(self, image, t: int | None = None) -> None:
     """Adds a frame to the map without querying (e.g. the database traversal)."""
@@ -272,21 +281,26 @@ class LoopDetector:
     """`add` for precomputed (already masked) raw encoder features; shifted_low: the frame's
     `encoder.shifted` descriptors for shift search (None: the frame is matched unshifted only)."""
     self._flush()
-    return self._add(low, high, t, image, None, shifted_low=shifted_low)
+    return self._add(low, high, t, image, None, shifted_low=shifted_low, words=self.word_vector(image))
 
   def query_features(self, low, high, image=None, query_t: int | None = None, shifted_low=None) -> Lookup:
     """`query` for precomputed raw encoder features (shifted_low as in `add_features`)."""
     self._flush()
     return self._query(low, high, max_frame=len(self) - 1,
                        query_t=self._state.n_queries if query_t is None else int(query_t), image=image,
-                       in_sequence=False, shifted_low=shifted_low)
+                       in_sequence=False, shifted_low=shifted_low, words=self.word_vector(image))
 
-  def insert_features(self, low, high, t: int | None = None, image=None, keyframe: bool | None = None) -> None:
+  def insert_features(self, low, high, t: int | None = None, image=None, keyframe: bool | None = None,
+                      words=None) -> None:
     """Appends a frame (raw encoder features) to Data(L), and to Data(H) when it is a key frame.
 
-    keyframe: None = seed 001's beta rule; True / False force the decision."""
+    keyframe: None = seed 001's beta rule; True / False force the decision. words: the frame's
+    `word_vector`, when already known (None: from image)."""
     self._flush()
-    self._update(det_state.insert(self.params, self._state, *self._checked_frame(low, high, t, image), keyframe))
+    frame = self._checked_frame(low, high, t, image)
+    if words is None:
+      words = self.word_vector(frame[3])
+    self._update(det_state.insert(self.params, self._state, *frame, keyframe, words=words))
 
   def prepare_frame(self, image_HxW: np.ndarray) -> np.ndarray:
     """A grey frame as the map stores it: uint8, dynamic objects masked and filled (advances the masker)."""
@@ -303,15 +317,35 @@ class LoopDetector:
     """(K, D) raw descriptors of a prepared frame slid sideways, for shift search (None when it is off)."""
     return self.encoder.shifted(image, self.params.shift)
 
-  def _add(self, low, high, t, image, started, defer: bool = False, shifted_low=None) -> Lookup:
+  @property
+  def n_words(self) -> int:
+    """Size of the word vocabulary in use (0: no word row)."""
+    return 0 if self.vocabulary is None else len(self.vocabulary)
+
+  def word_weight(self, in_sequence: bool = True) -> float:
+    """The word row's weight for the next query (word_row.py; 0 without a word row)."""
+    if self.vocabulary is None:
+      return 0.0
+    p, s = self.params, self.state
+    return word_row.weight(s.agreement if in_sequence else s.query_agreement, p.words_weight,
+                           p.words_agree_low, p.words_agree_high)
+
+  def word_vector(self, image) -> np.ndarray | None:
+    """The word vector of a prepared frame (None: no word row, no frame, or too small for ORB); its
+    ORB features are kept for the frame's verification."""
+    if self.vocabulary is None or image is None or not geometry.usable(np.shape(image), self.params.geometry)[0]:
+      return None
+    return words.vectors(self.vocabulary, [self._orb.of_image(image).descriptors])[0]
+
+  def _add(self, low, high, t, image, started, defer: bool = False, shifted_low=None, words=None) -> Lookup:
     n = len(self)
     frame = self._checked_frame(low, high, t, image)
     found = self._query(frame[0], frame[1], max_frame=n - self.params.exclude, query_t=frame[2], image=image,
-                        started=started, shifted_low=shifted_low)
+                        started=started, shifted_low=shifted_low, words=words)
     if defer:
-      self._deferred = frame
+      self._deferred = (frame, words)
     else:
-      self._update(det_state.insert(self.params, self._state, *frame))
+      self._update(det_state.insert(self.params, self._state, *frame, words=words))
     return found
 
   def _checked_frame(self, low, high, t, image) -> tuple:
@@ -326,7 +360,7 @@ class LoopDetector:
     return low, high, t, (None if not self.params.geometric or image is None else np.asarray(image, np.uint8))
 
   def _query(self, low, high, *, max_frame: int, query_t: int, image, started=None, in_sequence: bool = True,
-             shifted_low=None) -> Lookup:
+             shifted_low=None, words=None) -> Lookup:
     p, s = self.params, self._state
     first_stage = None
     if p.mode != "sequence" and max_frame >= 0 and s.n_frames:
@@ -335,7 +369,7 @@ class LoopDetector:
       first_stage = started() if started is not None else self._search_first_stage(low, high, max_frame)
     state, found = det_state.query(p, self._state, low, high, max_frame=max_frame, query_t=query_t, image=image,
                                    in_sequence=in_sequence, first_stage=first_stage, orb=self._orb,
-                                   shifted_low=shifted_low)
+                                   shifted_low=shifted_low, words=words)
     if found.verify_skipped is not None:
       self.geometry_skipped = found.verify_skipped
     self._update(state)
@@ -381,6 +415,9 @@ class LoopDetector:
     prev = self.masker.state() if hasattr(self.masker, "state") else None   # stateless maskers have none
     if prev is not None:
       arrays["motion_prev"] = prev
+    if self.vocabulary is not None:
+      arrays["word_centres"], arrays["word_idf"] = self.vocabulary.centres, self.vocabulary.idf
+      header["word_settings"] = self.vocabulary.settings
     mapstore.write_map(path, header, arrays)
 
   @classmethod
@@ -400,8 +437,11 @@ class LoopDetector:
             f"{header['dims']}, not {list(encoder.input_size)} / {list(encoder.dims)}; pass the workdir that built it")
     require(encoder.fingerprint() == header["fingerprint"],
             f"{path}: the map was built by a different model (parameters differ); pass the workdir that built it")
-    det = cls(config, encoder, masker=masker)
-    det._set_state(mapstore.from_arrays(det.params, header, arrays, path, *encoder.dims))
+    vocabulary = None
+    if "word_centres" in arrays:   # the words its frames were described with (version 4)
+      vocabulary = words.Vocabulary(arrays["word_centres"], arrays["word_idf"], header.get("word_settings", {}))
+    det = cls(config, encoder, masker=masker, vocabulary=vocabulary)
+    det._set_state(mapstore.from_arrays(det.params, header, arrays, path, *encoder.dims, n_words=det.n_words))
     if "motion_prev" in arrays and hasattr(det.masker, "restore"):
       det.masker.restore(arrays["motion_prev"])
     return det

@@ -261,6 +261,11 @@ def metrics_row(metrics: dict, detector) -> dict:
   row.update({k: round(float(metrics[k]), 6) for k in ("precision", "recall", "accuracy", "reported_r_at_1",
                                                         "reported_r_at_100p", "reported_ap")})
   row.update(n_declared=int(metrics["n_declared"]), n_keyframes=int(metrics["n_keyframes"]))
+  if detector.n_words:   # the word row's weight at the end of the stream, and the agreement that set it
+    s = detector.state
+    cross = s.query_agreement[1] > 0
+    row.update(words_weight=round(detector.word_weight(in_sequence=not cross), 4),
+               words_agreement=list(s.query_agreement if cross else s.agreement))
   return row
 
 

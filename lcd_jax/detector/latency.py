@@ -7,7 +7,8 @@ import time
 import numpy as np
 
 
-def _smooth_images(rng, n: int, size: tuple[int, int]) -> np.ndarray:
+def smooth_images(rng, n: int, size: tuple[int, int]) -> np.ndarray:
+  """n smooth random grey frames (bicubic upsampling of coarse noise)."""
   import cv2
   h, w = size
   base = rng.random((n, max(2, h // 8), max(2, w // 8))).astype(np.float32)
@@ -31,12 +32,13 @@ def measure_latency(detector, n_map: int = 10000, *, n_queries: int = 200, warmu
   rng = np.random.default_rng(seed)
   config = detector.config.as_configdict()   # a mutable copy
   config.exclude = 1
-  det = LoopDetector(config, detector.encoder, masker=detector.masker)
+  det = LoopDetector(config, detector.encoder, masker=detector.masker, vocabulary=detector.vocabulary)
   if detector.center is not None:
     det.set_center(*detector.center)
   size = detector.encoder.input_size
-  base = _smooth_images(rng, 64, size)
+  base = smooth_images(rng, 64, size)
   low0, high0 = detector.encoder.many(base)
+  words0 = [det.word_vector(b) for b in base]   # ORB once per distinct frame, not per stored copy
 
   def jitter(a, scale):
     x = a + scale * rng.standard_normal(a.shape).astype(np.float32) * np.abs(a).mean()
@@ -49,8 +51,8 @@ def measure_latency(detector, n_map: int = 10000, *, n_queries: int = 200, warmu
     lows, highs = jitter(low0[idx], 0.3), jitter(high0[idx], 0.3)
     for i in range(m):
       det.insert_features(lows[i], highs[i], keyframe=((a + i) % keyframe_every == 0),
-                          image=base[idx[i]] if config.geometric.enabled else None)
-  frames = _smooth_images(rng, warmup + n_queries, size) if images is None else np.asarray(images)
+                          image=base[idx[i]] if config.geometric.enabled else None, words=words0[idx[i]])
+  frames = smooth_images(rng, warmup + n_queries, size) if images is None else np.asarray(images)
   times = []
   for i in range(warmup + n_queries):
     img = frames[i % len(frames)]

@@ -10,7 +10,8 @@ are the state <-> file mapping. Data(H) is saved in the index's storage dtype (i
 scales by default: version 2; version 1 maps held float32 and still load). While a reference is
 pending, the reference slot holds the last key frame's descriptor (version 3); earlier maps held
 the previous reference there, and load with the key frame's Data(L) row instead (exact for
-`keyframe_feature = low`). Written
+`keyframe_feature = low`). Version 4 adds every frame's word vector, the word vocabulary and the
+agreement counts of the word row (word_row.py); earlier maps load without a word row. Written
 with `lcd_jax.io_utils.atomic_save_npz` (temp file + os.replace), so a crash during
 a save leaves the previous map intact.
 """
@@ -28,8 +29,8 @@ from lcd_jax.errors import LcdError, require
 from lcd_jax.index import dequantize, quantize
 
 FORMAT = "lcd_jax.detector_map"
-VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)
+VERSION = 4
+READABLE_VERSIONS = (1, 2, 3, 4)
 
 
 def write_map(path: str, header: dict, arrays: dict) -> None:
@@ -77,11 +78,14 @@ def to_arrays(state: det_state.DetectorState) -> tuple[dict, dict]:
   header = {"n_frames": state.low.n, "n_keyframes": state.keyframes.n, "n_pending": len(state.pending),
             "ref_pending": bool(state.ref_pending), "streak": int(state.streak), "n_queries": int(state.n_queries),
             "last_query": None if state.last_query is None else [int(v) for v in state.last_query],
-            "change_1": list(state.change_1), "change_lag": list(state.change_lag)}
+            "change_1": list(state.change_1), "change_lag": list(state.change_lag),
+            "agreement": list(state.agreement), "query_agreement": list(state.query_agreement)}
   arrays = {"low": state.low.view, "t": state.t.view, "keyframes": state.keyframes.view,
             "ref": np.zeros(0, np.float32) if state.ref is None else state.ref, "high": state.high.view}
   if state.high_scales is not None:
     arrays["high_scales"] = state.high_scales.view
+  if state.words is not None:
+    arrays["words"] = state.words.view
   if state.mu is not None:
     arrays["mu_low"], arrays["mu_high"] = state.mu
   if state.pending:
@@ -91,6 +95,9 @@ def to_arrays(state: det_state.DetectorState) -> tuple[dict, dict]:
     arrays["pending_keyframe"] = np.array([-1 if p.keyframe is None else int(p.keyframe) for p in state.pending], np.int8)
     if state.pending[0].image is not None:
       arrays["pending_images"] = np.stack([p.image for p in state.pending])
+    if state.words is not None:
+      zero = np.zeros(state.words.buffer.shape[1], np.float32)
+      arrays["pending_words"] = np.stack([zero if p.words is None else p.words for p in state.pending])
   images = state.images.view
   if len(images) and all(im is not None for im in images):
     arrays["images"] = np.stack(list(images))
@@ -102,8 +109,9 @@ def to_arrays(state: det_state.DetectorState) -> tuple[dict, dict]:
 
 
 def from_arrays(params: det_state.DetectorParams, header: dict, arrays: dict, path: str, d_low: int,
-                d_high: int) -> det_state.DetectorState:
-  """Inverse of `to_arrays` (Data(H) re-stored when the params' dtype differs from the file's)."""
+                d_high: int, n_words: int = 0) -> det_state.DetectorState:
+  """Inverse of `to_arrays` (Data(H) re-stored when the params' dtype differs from the file's);
+  n_words: the detector's vocabulary size (0: the map's word vectors, if any, are not used)."""
   n, k = int(header["n_frames"]), int(header["n_keyframes"])
   low, t, kf, high = arrays["low"], arrays["t"], arrays["keyframes"], arrays["high"]
   require(low.shape[0] == n and t.shape == (n,) and kf.shape == (k,) and high.shape[0] == k,
@@ -117,7 +125,11 @@ def from_arrays(params: det_state.DetectorParams, header: dict, arrays: dict, pa
           f"{path}: the map's int8 Data(H) has no per-row scales (corrupt file); rebuild the map")
   if high.dtype != np.dtype(params.high_dtype):
     high, scales = quantize(dequantize(high, scales if high.dtype == np.int8 else None), params.high_dtype)
-  state = det_state.empty(params, d_low, d_high)
+  words = arrays.get("words") if n_words else None
+  require(words is None or words.shape == (n, n_words),
+          f"{path}: the map's word vectors {words.shape if words is not None else None} disagree with its "
+          f"{n} frames and {n_words} words (corrupt file); rebuild the map")
+  state = det_state.empty(params, d_low, d_high, n_words=n_words if words is not None else 0)
   images = list(arrays["images"]) if (params.geometric and "images" in arrays) else [None] * n
   histories = {}
   for key, name in (("rows_sequence", "history"), ("rows_queries", "query_history")):
@@ -127,7 +139,8 @@ def from_arrays(params: det_state.DetectorParams, header: dict, arrays: dict, pa
   pending = tuple(
       det_state.Pending(arrays["pending_low"][i], arrays["pending_high"][i], int(arrays["pending_t"][i]),
               arrays["pending_images"][i] if "pending_images" in arrays else None,
-              None if int(arrays["pending_keyframe"][i]) < 0 else bool(arrays["pending_keyframe"][i]))
+              None if int(arrays["pending_keyframe"][i]) < 0 else bool(arrays["pending_keyframe"][i]),
+              arrays["pending_words"][i] if (words is not None and "pending_words" in arrays) else None)
       for i in range(int(header.get("n_pending", 0))))
   state = dataclasses.replace(
       state, low=state.low.extend(low), t=state.t.extend(t), keyframes=state.keyframes.extend(kf),
@@ -137,7 +150,11 @@ def from_arrays(params: det_state.DetectorParams, header: dict, arrays: dict, pa
       streak=int(header["streak"]), n_queries=int(header["n_queries"]),
       last_query=None if header["last_query"] is None else tuple(header["last_query"]), pending=pending,
       change_1=tuple(float(v) for v in header.get("change_1", ())),   # absent from maps of fixed-length configs
-      change_lag=tuple(float(v) for v in header.get("change_lag", ())), **histories)
+      change_lag=tuple(float(v) for v in header.get("change_lag", ())),
+      agreement=tuple(int(v) for v in header.get("agreement", (0, 0))),
+      query_agreement=tuple(int(v) for v in header.get("query_agreement", (0, 0))), **histories)
+  if words is not None:
+    state = dataclasses.replace(state, words=state.words.extend(words))
   if "mu_low" in arrays:
     state = det_state.with_center(state, arrays["mu_low"], arrays["mu_high"])
   if header.get("version", VERSION) < 3 and state.ref_pending and k and params.keyframe_feature == "low":

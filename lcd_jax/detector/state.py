@@ -28,7 +28,7 @@ import numpy as np
 
 from lcd_jax import geometry
 from lcd_jax.errors import require
-from lcd_jax.detector import auto_length
+from lcd_jax.detector import auto_length, word_row
 from lcd_jax.eval import sequence, shifts
 from lcd_jax.index import dequantize, quantize
 
@@ -101,6 +101,9 @@ class DetectorParams:
   sequence: int                        # queries per trajectory; 0 = chosen from the stream (auto_length.auto_length)
   verify_top_k: int
   verify_weight: float
+  words_weight: float                  # mode = sequence: the word row's largest weight (word_row.py; 0 = off)
+  words_agree_low: float               # ... its agreement at which the words start to count
+  words_agree_high: float              # ... and at which they count fully
   threshold: float
   size_correction: bool
   geometric: bool
@@ -136,6 +139,7 @@ class Pending:
   t: int
   image: np.ndarray | None
   keyframe: bool | None
+  words: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -147,6 +151,7 @@ class DetectorState:
   keyframes: Rows            # (K,) frame indices of the key frames
   high: Rows                 # (K, D_h) Data(H), in `params.high_dtype`
   high_scales: Rows | None   # (K,) per-row scales of int8 Data(H), else None
+  words: Rows | None = None  # (N, V) every frame's word vector (word_row.py; zero: none), None without a vocabulary
   ref: np.ndarray | None = None        # descriptor of the reference frame (of the last key frame while ref_pending)
   ref_pending: bool = False            # the next frame becomes the reference
   history: tuple = ()                  # mode sequence: the last in-sequence queries' standardised rows
@@ -154,6 +159,8 @@ class DetectorState:
   streak: int = 0                      # consecutive agreeing candidates (two_tier / single)
   last_query: tuple | None = None      # (query number, match index) of the last candidate
   n_queries: int = 0
+  agreement: tuple = (0, 0)            # mode sequence, in-sequence queries: (word / model agreements, sure queries)
+  query_agreement: tuple = (0, 0)      # ... of the cross-traversal queries
   mu: tuple | None = None              # (mu_low, mu_high) features are centred on (center = mean)
   pending: tuple = ()                  # warm-up frames, until the mean is known
   change_1: tuple = ()                 # sequence = 0: the last frames' cosine distances to the previous frame
@@ -173,11 +180,13 @@ class DetectorState:
     return dequantize(stored, None if self.high_scales is None else self.high_scales.view[:stop])
 
 
-def empty(params: DetectorParams, d_low: int, d_high: int) -> DetectorState:
+def empty(params: DetectorParams, d_low: int, d_high: int, n_words: int = 0) -> DetectorState:
+  """A state without frames; n_words: the vocabulary's size (0 = no word vectors kept)."""
   d_h = d_low if params.data_h == "low" else d_high
   return DetectorState(low=Rows.empty((d_low,)), t=Rows.empty((), np.int64), images=Rows.empty((), object),
                        keyframes=Rows.empty((), np.int64), high=Rows.empty((d_h,), params.high_dtype),
-                       high_scales=Rows.empty(()) if params.high_dtype == "int8" else None)
+                       high_scales=Rows.empty(()) if params.high_dtype == "int8" else None,
+                       words=Rows.empty((n_words,)) if n_words else None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,13 +233,14 @@ def centred(params: DetectorParams, state: DetectorState, low, high) -> tuple[np
 
 
 def insert(params: DetectorParams, state: DetectorState, low, high, t: int, image=None,
-           keyframe: bool | None = None) -> DetectorState:
+           keyframe: bool | None = None, words=None) -> DetectorState:
   """Appends a frame (raw features) to Data(L), and to Data(H) when it is a key frame
-  (keyframe: None = seed 001's beta rule; True / False force it). Warm-up frames wait for the mean."""
+  (keyframe: None = seed 001's beta rule; True / False force it); words: its word vector (None:
+  none). Warm-up frames wait for the mean."""
   if params.center == "mean" and state.mu is None:
-    state = dataclasses.replace(state, pending=state.pending + (Pending(low, high, int(t), image, keyframe),))
+    state = dataclasses.replace(state, pending=state.pending + (Pending(low, high, int(t), image, keyframe, words),))
     return finish_warmup(params, state) if len(state.pending) >= params.center_frames else state
-  return _insert_centred(params, state, *centred(params, state, low, high), int(t), image, keyframe)
+  return _insert_centred(params, state, *centred(params, state, low, high), int(t), image, keyframe, words)
 
 
 def finish_warmup(params: DetectorParams, state: DetectorState) -> DetectorState:
@@ -240,7 +250,7 @@ def finish_warmup(params: DetectorParams, state: DetectorState) -> DetectorState
                         np.mean([p.high for p in state.pending], axis=0))
   pending, state = state.pending, dataclasses.replace(state, pending=())
   for p in pending:
-    state = _insert_centred(params, state, *centred(params, state, p.low, p.high), p.t, p.image, p.keyframe)
+    state = _insert_centred(params, state, *centred(params, state, p.low, p.high), p.t, p.image, p.keyframe, p.words)
   return state
 
 
@@ -266,7 +276,7 @@ def _is_keyframe(params: DetectorParams, state: DetectorState, low, high) -> tup
   return False, state
 
 
-def _insert_centred(params, state, low, high, t: int, image, keyframe) -> DetectorState:
+def _insert_centred(params, state, low, high, t: int, image, keyframe, words=None) -> DetectorState:
   n = state.low.n
   if keyframe is None:
     keyframe, state = _is_keyframe(params, state, low, high)
@@ -274,6 +284,8 @@ def _insert_centred(params, state, low, high, t: int, image, keyframe) -> Detect
     state = dataclasses.replace(state, ref=_keyframe_desc(params, low, high).copy(), ref_pending=True)
   changes = {"low": state.low.append(low), "t": state.t.append(t),
              "images": state.images.append(image if params.geometric else None)}
+  if state.words is not None:
+    changes["words"] = state.words.append(np.zeros(state.words.buffer.shape[1], np.float32) if words is None else words)
   if params.mode == "sequence" and params.sequence == 0 and n >= auto_length.CHANGE_LAG:
     keep = auto_length.CHANGE_FRAMES - 1   # the last frames' changes: a camera that idles, then drives, is re-read
     changes.update(change_1=state.change_1[-keep:] + (1.0 - float(low @ state.low.view[n - 1]),),
@@ -295,6 +307,7 @@ class OrbCache:
   def __init__(self, params: geometry.GeometricParams):
     self.params = params
     self._features: dict[int, tuple[np.ndarray, geometry.Features]] = {}
+    self._last: tuple | None = None   # (image, features) of the last of_image: its words, then its verification
 
   def of_frame(self, state: DetectorState, j: int) -> geometry.Features:
     image = state.images.view[j]
@@ -304,7 +317,11 @@ class OrbCache:
     return kept[1]
 
   def of_image(self, image, keep_as: int | None = None) -> geometry.Features:
-    f = geometry.orb_features(image, self.params)
+    if self._last is not None and self._last[0] is image:
+      f = self._last[1]
+    else:
+      f = geometry.orb_features(image, self.params)
+      self._last = (image, f)
     if keep_as is not None:   # this frame's index once stored: found again if the same array is stored there
       self._features[keep_as] = (image, f)
     return f
@@ -329,20 +346,22 @@ def keyframes_by(state: DetectorState, max_frame: int) -> int:
 
 def query(params: DetectorParams, state: DetectorState, low, high, *, max_frame: int, query_t: int, image=None,
           in_sequence: bool = True, first_stage=None, orb: OrbCache | None = None,
-          shifted_low=None) -> tuple[DetectorState, Lookup]:
+          shifted_low=None, words=None) -> tuple[DetectorState, Lookup]:
   """Looks a frame (raw features) up among the frames with index <= max_frame, without storing it.
 
   first_stage: the first search's (scores (1, k), ids (1, k)), already run by the caller's index
   (Data(H) in two_tier mode, Data(L) in single); None = searched here. orb: ORB features of stored
   frames (made here when None). shifted_low: (K, D) raw descriptors of the frame slid sideways, in
-  the order of `params.shift.offsets` (mode = sequence; None = no shift search)."""
+  the order of `params.shift.offsets` (mode = sequence; None = no shift search). words: the frame's
+  word vector (mode = sequence; None = no word row)."""
   q = state.n_queries
   state = dataclasses.replace(state, n_queries=q + 1)
   if state.pending and max_frame >= 0:   # a query needs the map: the warm-up ends here
     state = finish_warmup(params, state)
   if params.mode == "sequence":
     return _sequence_query(params, state, low, high, max_frame=max_frame, query_t=query_t, image=image,
-                           in_sequence=in_sequence, orb=orb or OrbCache(params.geometry), shifted_low=shifted_low)
+                           in_sequence=in_sequence, orb=orb or OrbCache(params.geometry), shifted_low=shifted_low,
+                           words=words)
   match, score, n_ranges = -1, -np.inf, 0
   if max_frame >= 0 and state.low.n:
     low, high = centred(params, state, low, high)
@@ -422,8 +441,9 @@ def _unverifiable(params, state, image, match: int | None = None) -> str | None:
 
 
 def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, image, in_sequence: bool,
-                    orb: OrbCache, shifted_low=None) -> tuple[DetectorState, Lookup]:
-  """mode = sequence: the Data(L) row over every allowed frame, standardised, sequence-matched over
+                    orb: OrbCache, shifted_low=None, words=None) -> tuple[DetectorState, Lookup]:
+  """mode = sequence: the Data(L) row over every allowed frame, standardised (and fused with the
+  word row, word_row.py, when the frame and the map have word vectors), sequence-matched over
   the last `sequence_length` queries, size-corrected; its top candidates verified. Candidates that could
   not reach the threshold even with every feature an inlier are not verified (their score stays the
   sequence score)."""
@@ -435,8 +455,15 @@ def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, i
       row = _shift_searched(params, state, row, shifted_low, high, n_ok)
   else:
     row = np.zeros(0, np.float32)
+  z = sequence.standardize_row(row)
+  if n_ok and words is not None and state.words is not None and params.words_weight > 0:
+    key = "agreement" if in_sequence else "query_agreement"
+    z, agreement = word_row.fuse(z, words, state.words.view[:n_ok], getattr(state, key),
+                                 max_weight=params.words_weight, low=params.words_agree_low,
+                                 high=params.words_agree_high, in_sequence=in_sequence)
+    state = dataclasses.replace(state, **{key: agreement})
   key = "history" if in_sequence else "query_history"
-  history = (getattr(state, key) + (sequence.standardize_row(row),))[-params.history_length:]
+  history = (getattr(state, key) + (z,))[-params.history_length:]
   state = dataclasses.replace(state, **{key: history})
   length = sequence_length(params, state, in_sequence)
   seq = sequence.online_sequence_row(list(history[-length:]), in_sequence=in_sequence,
@@ -485,10 +512,10 @@ def _shift_searched(params, state, row_N, shifted_low_KxD, high, n_ok: int) -> n
 
 
 def add(params: DetectorParams, state: DetectorState, low, high, t: int | None = None, image=None, *,
-        first_stage=None, orb: OrbCache | None = None, shifted_low=None) -> tuple[DetectorState, Lookup]:
+        first_stage=None, orb: OrbCache | None = None, shifted_low=None, words=None) -> tuple[DetectorState, Lookup]:
   """One frame of an in-sequence stream: query the frames older than the exclusion window, then insert it."""
   n = state.n_frames
   t = n if t is None else int(t)
   state, found = query(params, state, low, high, max_frame=n - params.exclude, query_t=t, image=image,
-                       first_stage=first_stage, orb=orb, shifted_low=shifted_low)
-  return insert(params, state, low, high, t, image), found
+                       first_stage=first_stage, orb=orb, shifted_low=shifted_low, words=words)
+  return insert(params, state, low, high, t, image, words=words), found

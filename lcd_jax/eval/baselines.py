@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
+from lcd_jax import words
 from lcd_jax.errors import LcdError, require
 
 DEFAULT_BASELINES = ("raw", "patchnorm", "hog", "seqslam")
@@ -519,56 +520,6 @@ def _orb_descriptors(images: np.ndarray, orb, scale: int) -> list[np.ndarray]:
   return out
 
 
-def _hamming_to_one(packed_NxB8: np.ndarray, centre_B8: np.ndarray) -> np.ndarray:
-  return np.bitwise_count(packed_NxB8 ^ centre_B8[None, :]).sum(axis=1, dtype=np.int64)
-
-
-def assign_words(packed_NxB8: np.ndarray, centres_KxB8: np.ndarray, chunk: int = 16384) -> np.ndarray:
-  """Nearest centre (Hamming) of each packed binary descriptor, (N,) int64."""
-  C = np.unpackbits(centres_KxB8, axis=1).astype(np.float32)
-  c_ones = C.sum(axis=1)
-  out = np.empty(len(packed_NxB8), np.int64)
-  for lo in range(0, len(packed_NxB8), chunk):
-    bits = np.unpackbits(packed_NxB8[lo:lo + chunk], axis=1).astype(np.float32)
-    # Hamming = |a| + |c| - 2 a.c, exact for 0/1 vectors; one BLAS matmul per chunk
-    dist = bits.sum(axis=1)[:, None] + c_ones[None, :] - 2.0 * (bits @ C.T)
-    out[lo:lo + chunk] = dist.argmin(axis=1)
-  return out
-
-
-def hamming_kmedians(packed_NxB8: np.ndarray, k: int, rng: np.random.Generator, iters: int = 8) -> np.ndarray:
-  """Flat k-medians over packed binary descriptors with Hamming distance.
-
-  DBoW2's clustering in one level: k-means++ seeding, then Lloyd iterations
-  whose centroid is the bitwise majority of the members. (N, B/8) uint8 in,
-  (k', B/8) uint8 centres out (k' <= k when there are fewer distinct points).
-  """
-  n = len(packed_NxB8)
-  k = min(k, n)
-  centres = [packed_NxB8[rng.integers(n)]]
-  d_min = _hamming_to_one(packed_NxB8, centres[0]).astype(np.float64)
-  for _ in range(1, k):
-    p = d_min ** 2
-    if p.sum() <= 0:
-      break
-    centres.append(packed_NxB8[rng.choice(n, p=p / p.sum())])
-    d_min = np.minimum(d_min, _hamming_to_one(packed_NxB8, centres[-1]))
-  C = np.asarray(centres, np.uint8)
-  for _ in range(iters):
-    assign = assign_words(packed_NxB8, C)
-    order = np.argsort(assign, kind="stable")
-    used, starts = np.unique(assign[order], return_index=True)
-    bits = np.unpackbits(packed_NxB8[order], axis=1).astype(np.float32)
-    sums = np.add.reduceat(bits, starts, axis=0)
-    counts = np.diff(np.r_[starts, len(order)])[:, None]
-    newC = C.copy()
-    newC[used] = np.packbits(sums * 2 > counts, axis=1)  # bitwise majority (ties -> 0)
-    if np.array_equal(newC, C):
-      break
-    C = newC
-  return C
-
-
 @dataclasses.dataclass
 class BagOfWords(Baseline):
   """DBoW2-style ORB bag of words with a flat Hamming k-medians vocabulary.
@@ -590,8 +541,7 @@ class BagOfWords(Baseline):
   vocab_images: np.ndarray | None = None
   max_vocab_descriptors: int = 50_000
   name: str = "bow"
-  _vocab: np.ndarray | None = dataclasses.field(default=None, repr=False)
-  _idf: np.ndarray | None = dataclasses.field(default=None, repr=False)
+  _vocab: words.Vocabulary | None = dataclasses.field(default=None, repr=False)
 
   def _orb(self):
     return cv2.ORB_create(nfeatures=self.n_features, fastThreshold=self.fast_threshold)
@@ -601,50 +551,20 @@ class BagOfWords(Baseline):
 
   def fit(self, images: np.ndarray) -> "BagOfWords":
     """Learns the vocabulary and the idf weights on `images`."""
-    rng = np.random.default_rng(self.seed)
     descs = _orb_descriptors(images, self._orb(), self._scale(images))
     require(any(len(d) for d in descs),
             f"bow: ORB found no keypoints on any of the {len(images)} vocabulary images "
             f"({images.shape[1]}x{images.shape[2]}); raise min_side to upscale them more")
-    allD = np.concatenate(descs)
-    if len(allD) > self.max_vocab_descriptors:
-      allD = allD[rng.choice(len(allD), self.max_vocab_descriptors, replace=False)]
-    self._vocab = hamming_kmedians(allD, self.vocab_size, rng)
-    df = np.zeros(len(self._vocab))
-    for w in self._words(descs):
-      df[np.unique(w)] += 1
-    self._idf = np.log(len(images) / np.maximum(df, 1)).astype(np.float32)
+    self._vocab = words.fit(descs, size=self.vocab_size, seed=self.seed, max_descriptors=self.max_vocab_descriptors)
     return self
-
-  def _words(self, descs: list[np.ndarray]) -> list[np.ndarray]:
-    """Word ids of each image's descriptors (one batched assignment)."""
-    if not any(len(d) for d in descs):
-      return [np.zeros(0, np.int64) for _ in descs]
-    words = assign_words(np.concatenate(descs), self._vocab)
-    return np.split(words, np.cumsum([len(d) for d in descs])[:-1])
 
   def describe(self, images):
     if self._vocab is None:
       raise LcdError("bow: no vocabulary; call fit(images) or use similarity(dataset)")
-    descs = _orb_descriptors(images, self._orb(), self._scale(images))
-    V = np.zeros((len(images), len(self._vocab)), np.float32)
-    for i, w in enumerate(self._words(descs)):
-      if len(w):
-        V[i] = np.bincount(w, minlength=len(self._vocab)) / len(w) * self._idf  # tf * idf
-    s = V.sum(axis=1, keepdims=True)
-    return np.where(s > 0, V / np.where(s > 0, s, 1.0), 0.0).astype(np.float32)
+    return words.vectors(self._vocab, _orb_descriptors(images, self._orb(), self._scale(images)))
 
   def compare(self, dq, ddb):
-    # sum_w min(a_w, b_w) == 1 - 0.5 |a - b|_1 for L1-normalised non-negative vectors;
-    # computed over the (few) non-zero words of each query.
-    S = np.zeros((len(dq), len(ddb)), np.float32)
-    for i, v in enumerate(dq):
-      nz = np.flatnonzero(v)
-      if len(nz):
-        S[i] = np.minimum(v[nz][None, :], ddb[:, nz]).sum(axis=1)
-    S[dq.sum(axis=1) == 0] = -np.inf
-    S[:, ddb.sum(axis=1) == 0] = -np.inf
-    return S
+    return words.scores(dq, ddb)
 
   def _ensure_vocab(self, dataset):
     if self._vocab is None:
