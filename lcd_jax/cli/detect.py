@@ -199,6 +199,8 @@ def run(args) -> int:
     det.save(args.save_map)
   summary = {"frames": len(dataset.frames), "map_frames": len(det), "key_frames": det.n_keyframes,
              "loops": len(rows)}
+  if det.n_words:   # the ORB-word row's weight on this stream at its end (word_row.py)
+    summary["words_weight"] = round(det.word_weight(in_sequence=not cross), 4)
   if args.json_path:
     require(dataset.gt is not None or args.load_map,
             f"{spec}: no ground truth, so --json has nothing to score; pass a dataset with ground truth")

@@ -8,6 +8,9 @@ found, leaving the state they were given as it was:
     state, lookup = query(params, state, low, high, max_frame=..., query_t=..., image=...)
     state, lookup = add(params, state, low, high, t, image)            # query, then insert
 
+Each step also takes the frame's ORB-word vector (`words=`, from `LoopDetector.word_vector`) for
+the word row of mode sequence (word_row.py); a state made with `n_words = 0` keeps none.
+
 `LoopDetector` (detector.py) is a thin wrapper: it masks and encodes frames, keeps search
 indexes that mirror `state.high` / `state.low`, overlaps their search with the encoding, and
 hands those hits to `query` as `first_stage`; without them `query` searches the state itself.
