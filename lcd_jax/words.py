@@ -15,7 +15,7 @@ import json
 import numpy as np
 
 from lcd_jax.errors import require
-from lcd_jax.io_utils import atomic_save_npz
+from lcd_jax.io_utils import atomic_save_npz, open_npz
 
 DESCRIPTOR_BYTES = 32   # ORB's 256-bit descriptors
 
@@ -150,10 +150,17 @@ def save(path: str, vocab: Vocabulary) -> None:
 
 
 def load(path: str) -> Vocabulary:
-  with np.load(path, allow_pickle=False) as z:
+  """A vocabulary written by `save`; one-line errors for a missing, unreadable or malformed file."""
+  with open_npz(path, unreadable="not a readable word vocabulary", fix="fit it again (words.fit) and save it") as z:
     require({"centres", "idf", "settings"} <= set(z.files),
-            f"{path}: not a word vocabulary (needs centres, idf, settings); delete it and it is fitted again")
+            f"{path}: not a word vocabulary (needs centres, idf, settings); fit it again and save it")
     centres, idf, settings = z["centres"], z["idf"], json.loads(str(z["settings"]))
-  require(centres.ndim == 2 and centres.shape[1] == DESCRIPTOR_BYTES and idf.shape == (len(centres),),
-          f"{path}: malformed vocabulary (centres {centres.shape}, idf {idf.shape}); delete it and it is fitted again")
-  return Vocabulary(centres.astype(np.uint8), idf.astype(np.float32), settings)
+  return checked(centres, idf, settings, path)
+
+
+def checked(centres, idf, settings: dict, where: str) -> Vocabulary:
+  """A Vocabulary from stored arrays, or a one-line error naming `where` they came from."""
+  centres, idf = np.asarray(centres), np.asarray(idf)
+  require(centres.ndim == 2 and centres.shape[1] == DESCRIPTOR_BYTES and len(centres) > 0 and idf.shape == (len(centres),),
+          f"{where}: malformed word vocabulary (centres {centres.shape}, idf {idf.shape}); fit it again and save it")
+  return Vocabulary(centres.astype(np.uint8), idf.astype(np.float32), dict(settings))

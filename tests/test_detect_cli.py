@@ -14,6 +14,7 @@ import pytest
 from lcd_jax.cli import main
 from lcd_jax.detector.config import default_config
 from lcd_jax.detector import auto_length
+from lcd_jax.errors import LcdError
 from tests.conftest import tiny_ae_config
 
 WORLD = "synthetic:frames=240,blocks=2,loops=1,speed=0.5,size=32x64,exclude=20"
@@ -226,8 +227,6 @@ def test_the_word_vocabulary_is_learnt_once_on_the_training_frames_and_kept(work
   from lcd_jax.data.specs import load_dataset
   model = api.load(workdir)
   config = default_config()
-  # This model's 32 x 64 training frames are too small for ORB: no word row, and it says so.
-  assert calibration.vocabulary_for(workdir, model, config, progress=False) is None
   frames = load_dataset("synthetic:frames=60,size=48x96").frames
   monkeypatch.setattr(calibration, "calibration_frames", lambda model, spec: frames)
   fits = []
@@ -247,3 +246,13 @@ def test_the_word_vocabulary_is_learnt_once_on_the_training_frames_and_kept(work
   off = config.copy_and_resolve_references()
   off.words_weight = 0.0
   assert calibration.vocabulary_for(workdir, model, off, progress=False) is None
+  # A damaged file is learnt again; training frames that cannot be loaded leave the detector without a word row.
+  with open(path, "wb") as f:
+    f.write(b"not an npz")
+  assert len(calibration.vocabulary_for(workdir, model, config, progress=False)) > 0 and len(fits) == 3
+
+  def missing(model, spec):
+    raise LcdError("/data/world.npz: file not found; pass the path of an existing .npz file")
+  monkeypatch.setattr(calibration, "calibration_frames", missing)
+  os.remove(path)
+  assert calibration.vocabulary_for(workdir, model, config, progress=False) is None

@@ -66,7 +66,7 @@ def test_vectors_are_l1_tf_idf_and_an_image_scores_itself_highest(tmp_path):
 def test_a_bad_vocabulary_file_is_a_one_line_error(tmp_path):
   path = str(tmp_path / "v.npz")
   np.savez(path, centres=np.zeros((3, 16), np.uint8), idf=np.zeros(3, np.float32), settings=np.array("{}"))
-  with pytest.raises(LcdError, match="malformed vocabulary"):
+  with pytest.raises(LcdError, match="malformed word vocabulary"):
     words.load(path)
   np.savez(path, something=np.zeros(2))
   with pytest.raises(LcdError, match="not a word vocabulary"):
@@ -193,3 +193,33 @@ def test_add_equals_add_features_with_words_and_the_map_keeps_them(encoder, stre
   old = load_map(path, encoder)
   assert old.n_words == 0 and old.state.words is None
   assert np.isfinite(old.add_features(*encoder.one(frames[100]), image=frames[100]).score)
+
+
+def test_a_refilled_buffer_gets_its_own_orb_features_and_bad_word_input_is_refused(encoder, stream):
+  """The ORB memo that lets a frame's verification reuse its words' features goes by content: a
+  caller that refills one buffer gets each frame's own features, and the stored frames are copies."""
+  from lcd_jax.detector import state as S
+  frames, vocab = stream
+  det = LoopDetector(CFG, encoder, vocabulary=vocab)
+  buf = frames[0].copy()
+  first = det.word_vector(buf)
+  buf[:] = frames[50]
+  np.testing.assert_allclose(det.word_vector(buf), words.vectors(vocab, [geometry.orb_features(frames[50]).descriptors])[0])
+  assert not np.allclose(first, det.word_vector(buf))
+  cache = S.OrbCache(geometry.GeometricParams())
+  a = cache.of_image(buf)
+  buf[:] = frames[80]
+  b = cache.of_image(buf)
+  assert len(a.points_Nx2) != len(b.points_Nx2) or not np.array_equal(a.points_Nx2, b.points_Nx2)
+  det.insert_features(*encoder.one(buf), image=buf)
+  buf[:] = 0
+  assert det.state.images.view[0].any()                       # the map kept its own copy
+  low, high = encoder.one(frames[1])
+  with pytest.raises(LcdError, match="words has 3 values"):
+    det.insert_features(low, high, image=frames[1], words=np.ones(3))
+  with pytest.raises(LcdError, match="must exceed words_agree_low"):
+    LoopDetector({**CFG, "words_agree_high": 0.0}, encoder)
+  with pytest.raises(LcdError, match="words_weight=-1"):
+    LoopDetector({**CFG, "words_weight": -1.0}, encoder)
+  with pytest.raises(LcdError, match="must be a lcd_jax.words.Vocabulary"):
+    LoopDetector(CFG, encoder, vocabulary="vocab.npz")

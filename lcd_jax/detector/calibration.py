@@ -59,6 +59,7 @@ def _kind(config, image_size) -> str:
 def _vocabulary_settings(model, config) -> dict:
   orb = geometry.GeometricParams.of(config.geometric)
   return {"size": VOCABULARY_SIZE, "data": str(model.config.data), "split": str(model.config.split),
+          "input_size": [int(v) for v in model.config.model.input_size],
           "orb": {"n_features": orb.n_features, "min_height": orb.min_height}}
 
 
@@ -71,20 +72,23 @@ def vocabulary_for(workdir: str | None, model, config, *, progress: bool = True)
   settings = _vocabulary_settings(model, config)
   path = None if workdir is None else os.path.join(workdir, VOCABULARY_FILE)
   if path is not None and os.path.exists(path):
-    vocab = words.load(path)
-    if vocab.settings == settings:
-      return vocab
-  frames = calibration_frames(model, "train")
-  params = geometry.GeometricParams.of(config.geometric)
-  frames = [f for f in frames if geometry.usable(f.shape, params)[0]]
-  if not frames:
-    print("detector: the training frames are too small for ORB, so the detector has no word row", file=sys.stderr)
+    try:
+      vocab = words.load(path)
+      if vocab.settings == settings:
+        return vocab
+    except LcdError as e:   # learnt again below, over it
+      print(f"detector: {e}", file=sys.stderr)
+  try:
+    frames = calibration_frames(model, "train")
+    if progress:
+      print(f"detector: learning {VOCABULARY_SIZE} ORB words on {len(frames)} training frames"
+            + (f" -> {path}" if path else ""), file=sys.stderr)
+    params = geometry.GeometricParams.of(config.geometric)
+    vocab = words.fit([geometry.orb_features(f, params).descriptors for f in frames], size=VOCABULARY_SIZE,
+                      settings=settings)
+  except LcdError as e:   # e.g. the training data is not on this machine
+    print(f"detector: no word row (its vocabulary needs the model's training frames): {e}", file=sys.stderr)
     return None
-  if progress:
-    print(f"detector: learning {VOCABULARY_SIZE} ORB words on {len(frames)} training frames"
-          + (f" -> {path}" if path else ""), file=sys.stderr)
-  vocab = words.fit([geometry.orb_features(f, params).descriptors for f in frames], size=VOCABULARY_SIZE,
-                    settings=settings)
   if path is not None:
     words.save(path, vocab)
   return vocab

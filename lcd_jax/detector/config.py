@@ -28,8 +28,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.threshold = 2.5            # z-units; `lcd detect` uses the model's calibrated one (detector_calibration.json)
   c.words_weight = 1.0         # mode = sequence: the ORB word row's weight, where the words agree with the model on
                                # this stream's clear queries (one condition, e.g. indoors); 0 = off (detector/word_row.py)
-  c.words_agree_low = 0.30     # agreement at which the word row starts to count (seasons and light: 0.14-0.28)
-  c.words_agree_high = 0.45    # ... and at which it counts fully (one condition: 0.48-0.64; experiments/)
+  c.words_agree_low = 0.30     # agreement at which the word row starts to count (seasons and light: 0.14-0.49)
+  c.words_agree_high = 0.45    # ... and at which it counts fully (one condition: 0.50-0.65; experiments/)
   c.shift_steps = 2            # mode = sequence: each query is also matched slid sideways by up to this many
                                # steps each way, the best kept less a penalty (eval/shifts.py; 0 = off): world 4
                                # R@1 0.651 -> 0.760 with 15 queries, Nordland val within 0.005 (experiments/)

@@ -103,6 +103,9 @@ def _check_config(c) -> None:
   require(c.data_h_dtype in DTYPES, f"detector data_h_dtype={c.data_h_dtype!r}: use one of {', '.join(DTYPES)}")
   require(int(c.center_frames) >= 1, f"detector center_frames={c.center_frames}: use at least 1 frame")
   require(c.fill in masking.FILLS, f"detector fill={c.fill!r}: use one of {', '.join(masking.FILLS)}")
+  require(float(c.words_weight) >= 0, f"detector words_weight={c.words_weight}: use a weight >= 0 (0 = no word row)")
+  require(float(c.words_agree_high) > float(c.words_agree_low),
+          f"detector words_agree_high={c.words_agree_high} must exceed words_agree_low={c.words_agree_low}")
 
 
 @jax.jit
@@ -139,6 +142,8 @@ class LoopDetector:
         self.config.mask, **{k: self.config.motion[k] for k in ("model", "threshold", "scale", "dilate", "min_area")})
     self.geometry_skipped: str | None = None   # why frames were not verified (too small), once known
     p = self.params
+    require(vocabulary is None or isinstance(vocabulary, words.Vocabulary),
+            f"LoopDetector: vocabulary must be a lcd_jax.words.Vocabulary (words.load(path)), not {type(vocabulary).__name__}")
     self.vocabulary = vocabulary if (p.mode == "sequence" and p.words_weight > 0 and p.geometric) else None
     self.reset()
 
@@ -300,6 +305,12 @@ class LoopDetector:
     frame = self._checked_frame(low, high, t, image)
     if words is None:
       words = self.word_vector(frame[3])
+    elif self.vocabulary is not None:
+      words = np.asarray(words, np.float32).reshape(-1)
+      require(words.shape == (self.n_words,), f"insert_features: words has {words.size} values, the detector's "
+                                              f"vocabulary {self.n_words}; pass det.word_vector(image) or None")
+    else:
+      words = None   # no word row: nothing to keep
     self._update(det_state.insert(self.params, self._state, *frame, keyframe, words=words))
 
   def prepare_frame(self, image_HxW: np.ndarray) -> np.ndarray:
@@ -331,8 +342,8 @@ class LoopDetector:
                            p.words_agree_low, p.words_agree_high)
 
   def word_vector(self, image) -> np.ndarray | None:
-    """The word vector of a prepared frame (None: no word row, no frame, or too small for ORB); its
-    ORB features are kept for the frame's verification."""
+    """The word vector of a prepared frame (None: no word row, no frame, or too small for ORB); the
+    frame's own verification, if its query checks a candidate, reuses its ORB features."""
     if self.vocabulary is None or image is None or not geometry.usable(np.shape(image), self.params.geometry)[0]:
       return None
     return words.vectors(self.vocabulary, [self._orb.of_image(image).descriptors])[0]
@@ -357,7 +368,8 @@ class LoopDetector:
     t = len(self) if t is None else int(t)
     last = s.pending[-1].t if s.pending else (int(s.t.view[-1]) if s.t.n else None)
     require(last is None or t > last, f"LoopDetector: frame id t={t} must increase (last was {last})")
-    return low, high, t, (None if not self.params.geometric or image is None else np.asarray(image, np.uint8))
+    # A copy: a caller that refills one buffer frame after frame must not rewrite the stored frames.
+    return low, high, t, (None if not self.params.geometric or image is None else np.array(image, np.uint8))
 
   def _query(self, low, high, *, max_frame: int, query_t: int, image, started=None, in_sequence: bool = True,
              shifted_low=None, words=None) -> Lookup:
@@ -439,7 +451,7 @@ class LoopDetector:
             f"{path}: the map was built by a different model (parameters differ); pass the workdir that built it")
     vocabulary = None
     if "word_centres" in arrays:   # the words its frames were described with (version 4)
-      vocabulary = words.Vocabulary(arrays["word_centres"], arrays["word_idf"], header.get("word_settings", {}))
+      vocabulary = words.checked(arrays["word_centres"], arrays["word_idf"], header.get("word_settings", {}), path)
     det = cls(config, encoder, masker=masker, vocabulary=vocabulary)
     det._set_state(mapstore.from_arrays(det.params, header, arrays, path, *encoder.dims, n_words=det.n_words))
     if "motion_prev" in arrays and hasattr(det.masker, "restore"):

@@ -126,6 +126,8 @@ def from_arrays(params: det_state.DetectorParams, header: dict, arrays: dict, pa
   if high.dtype != np.dtype(params.high_dtype):
     high, scales = quantize(dequantize(high, scales if high.dtype == np.int8 else None), params.high_dtype)
   words = arrays.get("words") if n_words else None
+  require(not n_words or words is not None, f"{path}: the map has a word vocabulary but no word vectors "
+                                            "(corrupt file); rebuild the map")
   require(words is None or words.shape == (n, n_words),
           f"{path}: the map's word vectors {words.shape if words is not None else None} disagree with its "
           f"{n} frames and {n_words} words (corrupt file); rebuild the map")

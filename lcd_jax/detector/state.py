@@ -310,7 +310,7 @@ class OrbCache:
   def __init__(self, params: geometry.GeometricParams):
     self.params = params
     self._features: dict[int, tuple[np.ndarray, geometry.Features]] = {}
-    self._last: tuple | None = None   # (image, features) of the last of_image: its words, then its verification
+    self._last: tuple | None = None   # (a copy of the image, its features): a frame's words, then its verification
 
   def of_frame(self, state: DetectorState, j: int) -> geometry.Features:
     image = state.images.view[j]
@@ -320,11 +320,13 @@ class OrbCache:
     return kept[1]
 
   def of_image(self, image, keep_as: int | None = None) -> geometry.Features:
-    if self._last is not None and self._last[0] is image:
-      f = self._last[1]
+    image = np.asarray(image)
+    last = self._last
+    if last is not None and last[0].shape == image.shape and np.array_equal(last[0], image):   # by content: a
+      f = last[1]                                                                              # reused buffer is new
     else:
       f = geometry.orb_features(image, self.params)
-      self._last = (image, f)
+      self._last = (np.array(image, copy=True), f)
     if keep_as is not None:   # this frame's index once stored: found again if the same array is stored there
       self._features[keep_as] = (image, f)
     return f

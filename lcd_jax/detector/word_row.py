@@ -42,9 +42,8 @@ def fuse(model_z: np.ndarray, words_q: np.ndarray, words_db: np.ndarray, agreeme
          max_weight: float, low: float, high: float, in_sequence: bool) -> tuple[np.ndarray, tuple[int, int]]:
   """(the fused standardised row, the agreement counts after this query).
 
-  model_z: the query's standardised model row (NaN = not allowed); words_q (K,), words_db (N, K):
-  word vectors. The word row is scored only when it counts or the query is sure (it costs ~1 ms per
-  1000 frames)."""
+  model_z: the query's standardised model row (finite); words_q (K,), words_db (N, K): word vectors.
+  The word row is scored only when it counts or the query is sure (3 ms at 10k frames)."""
   lam = weight(agreement, max_weight, low, high)
   finite_m = np.isfinite(model_z)
   if not finite_m.any():
@@ -59,7 +58,8 @@ def fuse(model_z: np.ndarray, words_q: np.ndarray, words_db: np.ndarray, agreeme
     return model_z, agreement
   if sure:
     j_words = int(np.argmax(np.where(usable, word_z, -np.inf)))
-    close = abs(j_model - j_words) <= (AGREE_FRAMES if in_sequence else 0)
+    found = word_z[j_words] > 0   # a flat row (no word shared with any frame) found nothing
+    close = found and abs(j_model - j_words) <= (AGREE_FRAMES if in_sequence else 0)
     agreement = (agreement[0] + int(close), agreement[1] + 1)
   if lam <= 0.0:
     return model_z, agreement
