@@ -246,6 +246,7 @@ def test_the_word_vocabulary_is_learnt_once_on_the_training_frames_and_kept(work
   off = config.copy_and_resolve_references()
   off.words_weight = 0.0
   assert calibration.vocabulary_for(workdir, model, off, progress=False) is None
+  assert calibration.vocabulary_for(workdir, model, config, image_size=(32, 64), progress=False) is None   # no ORB
   # A damaged file is learnt again; training frames that cannot be loaded leave the detector without a word row.
   with open(path, "wb") as f:
     f.write(b"not an npz")

@@ -63,11 +63,15 @@ def _vocabulary_settings(model, config) -> dict:
           "orb": {"n_features": orb.n_features, "min_height": orb.min_height}}
 
 
-def vocabulary_for(workdir: str | None, model, config, *, progress: bool = True) -> words.Vocabulary | None:
+def vocabulary_for(workdir: str | None, model, config, *, image_size=None,
+                   progress: bool = True) -> words.Vocabulary | None:
   """The word vocabulary of the detector's word row: `<workdir>/word_vocabulary.npz` when it holds
   for these ORB settings, else learnt now on the model's training frames and written there
-  (atomically). None when the config uses no word row."""
+  (atomically). None when the config uses no word row, or frames of `image_size` (H, W) are too
+  small for ORB (they get no words)."""
   if config.mode != "sequence" or float(config.words_weight) <= 0 or not config.geometric.enabled:
+    return None
+  if image_size is not None and not geometry.usable(image_size, geometry.GeometricParams.of(config.geometric))[0]:
     return None
   settings = _vocabulary_settings(model, config)
   path = None if workdir is None else os.path.join(workdir, VOCABULARY_FILE)
@@ -168,7 +172,8 @@ def make_detector(model, config, *, workdir: str | None = None, threshold: float
   config = config.copy_and_resolve_references()
   source = "config"
   encoder = FeatureEncoder(model)   # compiled once, for the calibration and the detector
-  vocabulary = vocabulary_for(workdir, model, config, progress=progress) if workdir is not None else None
+  vocabulary = (vocabulary_for(workdir, model, config, image_size=image_size, progress=progress)
+                if workdir is not None else None)
   if config.mode == "sequence":
     if threshold is not None:
       config.threshold, source = float(threshold), "given"
