@@ -229,6 +229,7 @@ def test_the_word_vocabulary_is_learnt_once_on_the_training_frames_and_kept(work
   config = default_config()
   frames = load_dataset("synthetic:frames=60,size=48x96").frames
   monkeypatch.setattr(calibration, "calibration_frames", lambda model, spec: frames)
+  monkeypatch.setattr(calibration, "VOCABULARY_SIZE", 32)   # the logic, not the words: 4x faster
   fits = []
   real_fit = words.fit
   monkeypatch.setattr(words, "fit", lambda *a, **k: fits.append(1) or real_fit(*a, **k))
