@@ -56,8 +56,7 @@ def _kind(config, image_size) -> str:
   return "verified" if config.geometric.enabled and usable else "unverified"
 
 
-def _vocabulary_settings(model, config) -> dict:
-  orb = geometry.GeometricParams.of(config.geometric)
+def _vocabulary_settings(model, orb: geometry.GeometricParams) -> dict:
   return {"size": VOCABULARY_SIZE, "data": str(model.config.data), "split": str(model.config.split),
           "input_size": [int(v) for v in model.config.model.input_size],
           "orb": {"n_features": orb.n_features, "min_height": orb.min_height}}
@@ -71,9 +70,10 @@ def vocabulary_for(workdir: str | None, model, config, *, image_size=None,
   small for ORB (they get no words)."""
   if config.mode != "sequence" or float(config.words_weight) <= 0 or not config.geometric.enabled:
     return None
-  if image_size is not None and not geometry.usable(image_size, geometry.GeometricParams.of(config.geometric))[0]:
+  params = geometry.GeometricParams.of(config.geometric)
+  if image_size is not None and not geometry.usable(image_size, params)[0]:
     return None
-  settings = _vocabulary_settings(model, config)
+  settings = _vocabulary_settings(model, params)
   path = None if workdir is None else os.path.join(workdir, VOCABULARY_FILE)
   if path is not None and os.path.exists(path):
     try:
@@ -87,7 +87,6 @@ def vocabulary_for(workdir: str | None, model, config, *, image_size=None,
     if progress:
       print(f"detector: learning {VOCABULARY_SIZE} ORB words on {len(frames)} training frames"
             + (f" -> {path}" if path else ""), file=sys.stderr)
-    params = geometry.GeometricParams.of(config.geometric)
     vocab = words.fit([geometry.orb_features(f, params).descriptors for f in frames], size=VOCABULARY_SIZE,
                       settings=settings)
   except LcdError as e:   # e.g. the training data is not on this machine

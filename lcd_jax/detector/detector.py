@@ -4,8 +4,8 @@ Default (`mode = "sequence"`), per frame: mask dynamic objects, encode, compare 
 descriptor with every frame older than the exclusion window (Data(L)), standardise that
 row (fused with the frame's ORB-word row where the words have agreed with the model on this
 stream: one condition, e.g. indoors; word_row.py), score every candidate by the best straight
-trajectory through the last `sequence` queries' rows (`eval/sequence.py`, the same numbers as `lcd eval --seq`; by default the length
-follows how fast the stream's last 100 frames change), verify the top `verify_top_k` candidates
+trajectory through the last `sequence` queries' rows (`eval/sequence.py`, the same numbers as
+`lcd eval --seq`; by default the length follows how fast the stream's last 100 frames change), verify the top `verify_top_k` candidates
 with ORB + RANSAC and add `verify_weight` x their inlier score (`geometry.py`); the best is a
 loop when its score reaches `threshold`. Scores are in standard deviations of the query's own
 row, so one threshold suits every model and length; `lcd detect` takes the one calibrated on the
@@ -351,8 +351,10 @@ class LoopDetector:
   def _add(self, low, high, t, image, started, defer: bool = False, shifted_low=None, words=None) -> Lookup:
     n = len(self)
     frame = self._checked_frame(low, high, t, image)
-    found = self._query(frame[0], frame[1], max_frame=n - self.params.exclude, query_t=frame[2], image=image,
-                        started=started, shifted_low=shifted_low, words=words)
+    # The stored copy: its ORB features, kept by the verification, are then found again by identity.
+    found = self._query(frame[0], frame[1], max_frame=n - self.params.exclude, query_t=frame[2],
+                        image=image if frame[3] is None else frame[3], started=started, shifted_low=shifted_low,
+                        words=words)
     if defer:
       self._deferred = (frame, words)
     else:

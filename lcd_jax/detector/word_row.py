@@ -19,8 +19,6 @@ the verification then reuses.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from lcd_jax import words
@@ -42,18 +40,15 @@ def fuse(model_z: np.ndarray, words_q: np.ndarray, words_db: np.ndarray, agreeme
          max_weight: float, low: float, high: float, in_sequence: bool) -> tuple[np.ndarray, tuple[int, int]]:
   """(the fused standardised row, the agreement counts after this query).
 
-  model_z: the query's standardised model row (finite); words_q (K,), words_db (N, K): word vectors.
-  The word row is scored only when it counts or the query is sure (3 ms at 10k frames)."""
+  model_z: the query's standardised model row (finite, not empty); words_q (K,), words_db (N, K):
+  word vectors. The word row is scored only when it counts or the query is sure (3 ms at 10k frames)."""
   lam = weight(agreement, max_weight, low, high)
-  finite_m = np.isfinite(model_z)
-  if not finite_m.any():
-    return model_z, agreement
-  j_model = int(np.argmax(np.where(finite_m, model_z, -np.inf)))
-  sure = model_z[j_model] - math.sqrt(2.0 * math.log(max(int(finite_m.sum()), 2))) >= PEAK_MARGIN
+  j_model = int(np.argmax(model_z))
+  sure = model_z[j_model] - sequence.expected_best(model_z) >= PEAK_MARGIN
   if lam <= 0.0 and not sure:
     return model_z, agreement
   word_z = sequence.standardize_rows(words.scores(words_q, words_db), None)[0]   # NaN: a frame without words
-  usable = np.isfinite(word_z) & finite_m
+  usable = np.isfinite(word_z)
   if not usable.any():
     return model_z, agreement
   if sure:
