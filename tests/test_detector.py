@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from lcd_jax.detector import LoopDetector, load_map
+from lcd_jax.detector import LoopDetector, load_map, mapstore
 from lcd_jax.detector.encoder import FeatureEncoder
 from lcd_jax.errors import LcdError
 from lcd_jax.models.deconvnet import DeconvNetAE
@@ -396,7 +396,7 @@ def test_a_version_2_map_pending_a_reference_compares_with_its_key_frame(encoder
   with np.load(path) as z:
     arrays = {k: z[k] for k in z.files}
   header = json.loads(str(arrays.pop("header")))
-  assert header["version"] == 4 and header["ref_pending"]
+  assert header["version"] == mapstore.VERSION and header["ref_pending"]
   np.testing.assert_allclose(arrays["ref"], b, atol=1e-6)
   header["version"], arrays["ref"] = 2, a    # what version 2 wrote: the reference before
   np.savez(path, header=np.array(json.dumps(header)), **arrays)

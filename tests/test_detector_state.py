@@ -239,3 +239,42 @@ def test_a_camera_that_idles_first_gets_its_length_once_it_moves():
       assert S.sequence_length(params, state) == auto_length.AUTO_LENGTHS[-1]
   assert S.sequence_length(params, state) == auto_length.AUTO_LENGTHS[0]
   assert len(state.change_1) == len(state.change_lag) == auto_length.CHANGE_FRAMES
+
+
+@pytest.mark.parametrize("mode", ["single", "sequence"])
+def test_queries_of_another_traversal_are_centred_on_their_own_running_mean(encoder, mode):
+  """A condition that adds one vector to every query (night, winter) hides the places when the
+  queries are centred on the map's mean; on the queries' running mean they are found again. The
+  pure steps equal the detector, and the running sums survive the map file."""
+  d_low, d_high = encoder.dims
+  rng = np.random.default_rng(0)
+  places_low, places_high = rng.standard_normal((10, d_low)), rng.standard_normal((10, d_high))
+  shift_low, shift_high = 1.5 * rng.standard_normal(d_low), 1.5 * rng.standard_normal(d_high)
+  order = np.tile(np.arange(10), 3)
+  noise = lambda d: 0.05 * rng.standard_normal((len(order), d))
+  q_low, q_high = places_low[order] + shift_low + noise(d_low), places_high[order] + shift_high + noise(d_high)
+  det = LoopDetector(dict(ROUTE_CFG, mode=mode, center="mean", gamma=-1.0, consistency=1, sequence=1,
+                          shift_steps=0, threshold=-100.0, data_h="low", **{"geometric.enabled": False}), encoder)
+  det.set_center(places_low.mean(0), places_high.mean(0))
+  for i in range(10):
+    det.insert_features(places_low[i], places_high[i], t=i)
+  params, state = det.params, det.state
+  on_map_mean = lambda z: (z - places_low.mean(0)) / np.linalg.norm(z - places_low.mean(0), axis=1, keepdims=True)
+  stored = det.state.low.view
+  assert (np.argmax(on_map_mean(q_low) @ stored.T, 1) == order).mean() < 0.5   # the condition hides the places
+  matches, saved = [], None
+  for i in range(len(order)):
+    lk = det.query_features(q_low[i], q_high[i], query_t=i)
+    state, pure = S.query(params, state, q_low[i], q_high[i], max_frame=9, query_t=i, in_sequence=False)
+    assert pure.match == lk.match and pure.score == pytest.approx(lk.score, abs=1e-4)
+    matches.append(lk.match)
+    if i == 14:
+      saved = mapstore.to_arrays(state)
+  assert (np.array(matches[20:]) == order[20:]).all()
+  assert state.query_sums[2] == len(order)
+  np.testing.assert_allclose(S.query_mean(params, state, q_low[0], q_high[0])[0],
+                             (q_low.sum(0) + q_low[0] + 10 * places_low.mean(0)) / (len(order) + 11), rtol=1e-5)
+  restored = mapstore.from_arrays(params, *saved, "mem", d_low, d_high)
+  for i in range(15, len(order)):
+    restored, lk = S.query(params, restored, q_low[i], q_high[i], max_frame=9, query_t=i, in_sequence=False)
+    assert lk.match == matches[i]

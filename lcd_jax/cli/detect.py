@@ -58,7 +58,8 @@ def add_arguments(p):
   p.add_argument("--fill", choices=("mean", "inpaint"), help="how masked pixels are filled")
   p.add_argument("--geometric", action="store_true", help="verify loops with ORB + RANSAC fundamental matrix")
   p.add_argument("--calibrate", default="train",
-                 help="frames for the feature centring mean: train (the model's training data, default), "
+                 help="frames for the feature centring mean: train (the model's training data, default; across "
+                      "traversals the map's own frames, and each query on the queries' running mean), "
                       "none (the stream's first frames), or a dataset spec")
   p.add_argument("--save-map", help="save the map (atomically) here at the end")
   p.add_argument("--load-map", help="resume from a saved map (frames continue its stream)")
@@ -180,8 +181,9 @@ def run(args) -> int:
     threshold_source = "map"
   if len(det) == 0:
     from lcd_jax.detector.evaluate import evaluate_result, metrics_row, process_sequence
+    # A centring the user chose holds across traversals too; by default the map is centred on its own mean.
     r = process_sequence(det, dataset.frames, dataset.queries if cross else None, online=not args.batch,
-                         progress=progress)
+                         centre_on_map=args.calibrate == "train", progress=progress)
     rows = [(i, r.candidates[i], r.scores[i], r.verified[i]) for i in range(len(r.candidates)) if r.candidates[i] >= 0]
     if dataset.gt is not None:
       metrics = evaluate_result(r, dataset, exclude=int(det.config.exclude))
@@ -243,7 +245,8 @@ def _run_sweep(args, model, dataset, config, progress) -> int:
   from lcd_jax.detector.evaluate import calibration_frames
   points = module.get_sweep()
   calib = calibration_frames(model, args.calibrate) if config.center == "mean" else None
-  result = run_sweep(model, dataset, config, points, exclude=args.exclude, calibration=calib, progress=progress)
+  result = run_sweep(model, dataset, config, points, exclude=args.exclude, calibration=calib,
+                     centre_on_map=args.calibrate == "train", progress=progress)
   text = markdown_tables(result, title=f"{args.dataset or args.images} ({os.path.basename(args.workdir.rstrip('/'))})")
   return _emit(args, text, result)
 

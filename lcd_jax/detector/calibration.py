@@ -39,12 +39,13 @@ VOCABULARY_FILE = "word_vocabulary.npz"
 VOCABULARY_SIZE = 500
 QUANTILE = 0.995      # the demo's model on world 4: precision 0.987 at recall 0.255 (at weight 2, 0.99: 0.935 at 0.318)
 MAX_QUERIES = 1500    # per dataset part: enough for a 0.5% quantile, a few seconds each
+SCORING = 2          # raised when the detector's scores change under the same settings (2: traversal centring)
 KEYS = ("mode", "sequence", "verify_top_k", "verify_weight", "size_correction", "shift_steps", "shift_fraction",
         "shift_penalty", "center", "mask", "fill")
 
 
 def _settings(config) -> dict:
-  out = {**{k: config[k] for k in KEYS}, "geometric": bool(config.geometric.enabled)}
+  out = {**{k: config[k] for k in KEYS}, "geometric": bool(config.geometric.enabled), "scoring": SCORING}
   if int(config.sequence) == 0:   # the automatic rule's constants: a changed rule refits the threshold
     out["auto_length"] = [list(auto_length.AUTO_LENGTHS), list(auto_length.AUTO_BOUNDS), auto_length.CHANGE_FRAMES]
   return out

@@ -55,8 +55,9 @@ known (never longer than the exclusion window, so no query waits).
 Cross-traversal use (e.g. Nordland summer -> winter): `insert` the database
 traversal (map only, no queries), then `query` each frame of the other
 traversal (lookup only, no exclusion window: the traversals are different
-times; the map is not changed). Temporal consistency still applies, since the
-queries form a sequence of their own.
+times; the map keeps its frames). Temporal consistency still applies, since the
+queries form a sequence of their own. Each query is centred on the queries' running
+mean rather than the map's, so a condition that shifts every query alike is removed.
 """
 
 from __future__ import annotations
@@ -214,7 +215,9 @@ class LoopDetector:
     return self.state.mu
 
   def calibrate(self, frames) -> None:
-    """Sets the centring mean from frames (masked and encoded like the stream), before the first frame."""
+    """Sets the centring mean from frames (masked and encoded like the stream), before the first frame.
+    For a map of one traversal that another will query, pass the map's own frames (`process_sequence`
+    does); the queries are then centred on their own running mean (`state.query_mean`)."""
     require(len(self) == 0, "LoopDetector.calibrate: call it before the first frame (or after reset())")
     frames = np.asarray(frames)
     require(frames.ndim == 3 and len(frames) > 0, f"calibrate: expected (N, H, W) frames, got shape {frames.shape}")
@@ -380,7 +383,8 @@ class LoopDetector:
     if p.mode != "sequence" and max_frame >= 0 and s.n_frames:
       if s.pending:   # the warm-up ends with the first query that needs the map
         self._update(det_state.finish_warmup(p, s))
-      first_stage = started() if started is not None else self._search_first_stage(low, high, max_frame)
+      first_stage = started() if started is not None else self._search_first_stage(low, high, max_frame,
+                                                                                    in_sequence)
     state, found = det_state.query(p, self._state, low, high, max_frame=max_frame, query_t=query_t, image=image,
                                    in_sequence=in_sequence, first_stage=first_stage, orb=self._orb,
                                    shifted_low=shifted_low, words=words)
@@ -389,10 +393,12 @@ class LoopDetector:
     self._update(state)
     return found
 
-  def _search_first_stage(self, low, high, max_frame: int):
-    """The index's first-stage hits for a frame on the host (None: nothing to search)."""
+  def _search_first_stage(self, low, high, max_frame: int, in_sequence: bool = True):
+    """The index's first-stage hits for a frame on the host (None: nothing to search), centred as
+    `det_state.query` centres it."""
     p, s = self.params, self._state
-    low_c, high_c = det_state.centred(p, s, low, high)
+    mu = None if in_sequence else det_state.query_mean(p, s, low, high)
+    low_c, high_c = det_state.centred(p, s, low, high, mu)
     if p.mode == "two_tier":
       n_ok = det_state.keyframes_by(s, max_frame)
       return self._high_index.search(high_c[None], min(p.top_k, n_ok), max_id=n_ok - 1) if n_ok else None

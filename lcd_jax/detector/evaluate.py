@@ -79,13 +79,15 @@ def encode_frames(detector, frames: np.ndarray, *, keep_images: bool | None = No
 
 
 def process_sequence(detector, frames=None, queries=None, *, features: Features | None = None,
-                     query_features: Features | None = None, online: bool = False,
+                     query_features: Features | None = None, online: bool = False, centre_on_map: bool = True,
                      progress: bool = True) -> SequenceResult:
   """Streams a sequence (and, for cross-traversal data, then its queries) through `detector`.
 
   The detector must be empty (a fresh one). In-sequence: every frame is `add`ed
   (queried, then inserted) with t = its index. Cross-traversal: `frames` are
-  inserted, then each of `queries` is looked up; candidates index `frames`.
+  inserted, then each of `queries` is looked up; candidates index `frames`. There, with
+  `centre_on_map` and center = mean, the map is centred on its own frames' mean (the queries on
+  theirs, `state.query_mean`), as `lcd eval` centres each traversal.
   """
   require(len(detector) == 0, "run_sequence needs an empty detector (a fresh LoopDetector or .reset())")
   cross = queries is not None or query_features is not None
@@ -93,6 +95,11 @@ def process_sequence(detector, frames=None, queries=None, *, features: Features 
     require(frames is not None, "online=True streams images: pass frames")
   elif features is None:
     features = encode_frames(detector, frames, progress=False)
+  if cross and centre_on_map and detector.config.center == "mean":
+    if online:
+      detector.calibrate(frames)
+    else:
+      detector.set_center(features.low.mean(0), features.high.mean(0))
   if cross and not online and query_features is None:
     # Queries are a stream of their own: the motion masker must not carry the last database frame over.
     detector.masker.reset()

@@ -11,7 +11,8 @@ scales by default: version 2; version 1 maps held float32 and still load). While
 pending, the reference slot holds the last key frame's descriptor (version 3); earlier maps held
 the previous reference there, and load with the key frame's Data(L) row instead (exact for
 `keyframe_feature = low`). Version 4 adds every frame's word vector, the word vocabulary and the
-agreement counts of the word row (word_row.py); earlier maps load without a word row. Written
+agreement counts of the word row (word_row.py); earlier maps load without a word row. Version 5
+adds the running sums of the cross-traversal queries (`state.query_mean`). Written
 with `lcd_jax.io_utils.atomic_save_npz` (temp file + os.replace), so a crash during
 a save leaves the previous map intact.
 """
@@ -29,8 +30,8 @@ from lcd_jax.errors import LcdError, require
 from lcd_jax.index import dequantize, quantize
 
 FORMAT = "lcd_jax.detector_map"
-VERSION = 4
-READABLE_VERSIONS = (1, 2, 3, 4)
+VERSION = 5
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 
 
 def write_map(path: str, header: dict, arrays: dict) -> None:
@@ -79,7 +80,8 @@ def to_arrays(state: det_state.DetectorState) -> tuple[dict, dict]:
             "ref_pending": bool(state.ref_pending), "streak": int(state.streak), "n_queries": int(state.n_queries),
             "last_query": None if state.last_query is None else [int(v) for v in state.last_query],
             "change_1": list(state.change_1), "change_lag": list(state.change_lag),
-            "agreement": list(state.agreement), "query_agreement": list(state.query_agreement)}
+            "agreement": list(state.agreement), "query_agreement": list(state.query_agreement),
+            "query_count": 0 if state.query_sums is None else int(state.query_sums[2])}
   arrays = {"low": state.low.view, "t": state.t.view, "keyframes": state.keyframes.view,
             "ref": np.zeros(0, np.float32) if state.ref is None else state.ref, "high": state.high.view}
   if state.high_scales is not None:
@@ -88,6 +90,8 @@ def to_arrays(state: det_state.DetectorState) -> tuple[dict, dict]:
     arrays["words"] = state.words.view
   if state.mu is not None:
     arrays["mu_low"], arrays["mu_high"] = state.mu
+  if state.query_sums is not None:
+    arrays["query_sum_low"], arrays["query_sum_high"] = state.query_sums[:2]
   if state.pending:
     arrays["pending_low"] = np.stack([p.low for p in state.pending])
     arrays["pending_high"] = np.stack([p.high for p in state.pending])
@@ -159,6 +163,12 @@ def from_arrays(params: det_state.DetectorParams, header: dict, arrays: dict, pa
     state = dataclasses.replace(state, words=state.words.extend(words))
   if "mu_low" in arrays:
     state = det_state.with_center(state, arrays["mu_low"], arrays["mu_high"])
+  if "query_sum_low" in arrays:
+    require(arrays["query_sum_low"].shape == (d_low,) and arrays["query_sum_high"].shape == (d_high,),
+            f"{path}: the map's query sums disagree with the model's feature sizes (corrupt file); rebuild the map")
+    state = dataclasses.replace(state, query_sums=(np.asarray(arrays["query_sum_low"], np.float32),
+                                                   np.asarray(arrays["query_sum_high"], np.float32),
+                                                   int(header.get("query_count", 0))))
   if header.get("version", VERSION) < 3 and state.ref_pending and k and params.keyframe_feature == "low":
     state = dataclasses.replace(state, ref=np.array(state.low.view[int(kf[-1])]))   # what version 3 keeps there
   return state

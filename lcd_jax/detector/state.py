@@ -33,6 +33,7 @@ from lcd_jax import geometry
 from lcd_jax.errors import require
 from lcd_jax.detector import auto_length, word_row
 from lcd_jax.eval import sequence, shifts
+from lcd_jax.eval.baselines import MEAN_PRIOR_FRAMES
 from lcd_jax.index import dequantize, quantize
 
 MODES = ("sequence", "two_tier", "single")
@@ -165,6 +166,7 @@ class DetectorState:
   agreement: tuple = (0, 0)            # mode sequence, in-sequence queries: (word / model agreements, sure queries)
   query_agreement: tuple = (0, 0)      # ... of the cross-traversal queries
   mu: tuple | None = None              # (mu_low, mu_high) features are centred on (center = mean)
+  query_sums: tuple | None = None      # cross-traversal queries: (sum of raw low, of raw high, count); see query_mean
   pending: tuple = ()                  # warm-up frames, until the mean is known
   change_1: tuple = ()                 # sequence = 0: the last frames' cosine distances to the previous frame
   change_lag: tuple = ()               # ... and to the frame auto_length.CHANGE_LAG back
@@ -223,16 +225,39 @@ def with_center(state: DetectorState, mu_low, mu_high) -> DetectorState:
                                         np.asarray(mu_high, np.float32).reshape(-1)))
 
 
-def centred(params: DetectorParams, state: DetectorState, low, high) -> tuple[np.ndarray, np.ndarray]:
-  """Raw encoder features -> the stored / compared form (centred and re-normalised when center =
-  mean); (low, Data(H) feature): data_h = low (the default) stores the low descriptor in Data(H) too."""
+def centred(params: DetectorParams, state: DetectorState, low, high, mu=None) -> tuple[np.ndarray, np.ndarray]:
+  """Raw encoder features -> the stored / compared form (centred on `mu`, default the map's mean
+  `state.mu`, and re-normalised when center = mean); (low, Data(H) feature): data_h = low (the
+  default) stores the low descriptor in Data(H) too."""
   low = np.asarray(low, np.float32).reshape(-1)
   high = np.asarray(high, np.float32).reshape(-1)
   if params.center == "mean":
-    mu_low, mu_high = state.mu
+    mu_low, mu_high = state.mu if mu is None else mu
     low, high = low - mu_low, high - mu_high
     low, high = low / max(float(np.linalg.norm(low)), 1e-8), high / max(float(np.linalg.norm(high)), 1e-8)
   return (low, low) if params.data_h == "low" else (low, high)
+
+
+def query_mean(params: DetectorParams, state: DetectorState, low, high) -> tuple | None:
+  """The mean a cross-traversal query (raw features) is centred on, or None (not centred): the
+  queries' running mean, this frame included, shrunk towards the map's mean with the weight of
+  `MEAN_PRIOR_FRAMES` frames. So what the query traversal's condition (night, winter) adds to
+  every frame is removed online, as `lcd eval` removes it (eval.baselines.traversal_means). The
+  real-data model's single image on SPED val, R@1: 0.769 against 0.736 on the map's mean alone
+  (experiments/2026-12-22_traversal_centring.md)."""
+  if params.center != "mean" or state.mu is None:
+    return None
+  (mu_low, mu_high), w = state.mu, MEAN_PRIOR_FRAMES
+  s_low, s_high, n = state.query_sums if state.query_sums is not None else (0.0, 0.0, 0)
+  low, high = np.asarray(low, np.float32).reshape(-1), np.asarray(high, np.float32).reshape(-1)
+  return (s_low + low + w * mu_low) / (n + 1 + w), (s_high + high + w * mu_high) / (n + 1 + w)
+
+
+def _with_query(state: DetectorState, low, high) -> DetectorState:
+  """The state with a cross-traversal query's raw features added to the queries' running sums."""
+  low, high = np.asarray(low, np.float32).reshape(-1), np.asarray(high, np.float32).reshape(-1)
+  s_low, s_high, n = state.query_sums if state.query_sums is not None else (0.0, 0.0, 0)
+  return dataclasses.replace(state, query_sums=(s_low + low, s_high + high, n + 1))
 
 
 def insert(params: DetectorParams, state: DetectorState, low, high, t: int, image=None,
@@ -363,13 +388,16 @@ def query(params: DetectorParams, state: DetectorState, low, high, *, max_frame:
   state = dataclasses.replace(state, n_queries=q + 1)
   if state.pending and max_frame >= 0:   # a query needs the map: the warm-up ends here
     state = finish_warmup(params, state)
+  mu = None if in_sequence else query_mean(params, state, low, high)
+  if mu is not None:
+    state = _with_query(state, low, high)
   if params.mode == "sequence":
     return _sequence_query(params, state, low, high, max_frame=max_frame, query_t=query_t, image=image,
                            in_sequence=in_sequence, orb=orb or OrbCache(params.geometry), shifted_low=shifted_low,
-                           words=words)
+                           words=words, mu=mu)
   match, score, n_ranges = -1, -np.inf, 0
   if max_frame >= 0 and state.low.n:
-    low, high = centred(params, state, low, high)
+    low, high = centred(params, state, low, high, mu)
     if params.mode == "two_tier":
       found = _ranges(params, state, high, max_frame, first_stage)
       if found is not None:
@@ -446,18 +474,18 @@ def _unverifiable(params, state, image, match: int | None = None) -> str | None:
 
 
 def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, image, in_sequence: bool,
-                    orb: OrbCache, shifted_low=None, words=None) -> tuple[DetectorState, Lookup]:
+                    orb: OrbCache, shifted_low=None, words=None, mu=None) -> tuple[DetectorState, Lookup]:
   """mode = sequence: the Data(L) row over every allowed frame, standardised (and fused with the
   word row, word_row.py, when the frame and the map have word vectors), sequence-matched over
   the last `sequence_length` queries, size-corrected; its top candidates verified. Candidates that could
   not reach the threshold even with every feature an inlier are not verified (their score stays the
-  sequence score)."""
+  sequence score). mu: the mean the query is centred on (None: the map's)."""
   n_ok = max_frame + 1 if (max_frame >= 0 and not state.pending) else 0
   if n_ok:
-    low, _ = centred(params, state, low, high)
+    low, _ = centred(params, state, low, high, mu)
     row = np.einsum("nd,d->n", state.low.view[:n_ok], low)   # numpy's loop, not BLAS (see query)
     if shifted_low is not None and len(shifted_low):
-      row = _shift_searched(params, state, row, shifted_low, high, n_ok)
+      row = _shift_searched(params, state, row, shifted_low, high, n_ok, mu)
   else:
     row = np.zeros(0, np.float32)
   z = sequence.standardize_row(row)
@@ -506,12 +534,12 @@ def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, i
                        verify_skipped=skipped, sequence=length)
 
 
-def _shift_searched(params, state, row_N, shifted_low_KxD, high, n_ok: int) -> np.ndarray:
+def _shift_searched(params, state, row_N, shifted_low_KxD, high, n_ok: int, mu=None) -> np.ndarray:
   """The Data(L) row after shift search (eval/shifts.py), from the frame's shifted raw descriptors."""
   steps = params.shift.step_counts
   require(len(shifted_low_KxD) == len(steps), f"shift search: {len(shifted_low_KxD)} shifted descriptors given, "
                                                f"the detector's shift_steps={params.shift.steps} needs {len(steps)}")
-  lows = np.stack([centred(params, state, z, high)[0] for z in np.asarray(shifted_low_KxD, np.float32)])
+  lows = np.stack([centred(params, state, z, high, mu)[0] for z in np.asarray(shifted_low_KxD, np.float32)])
   rows = np.einsum("nd,kd->kn", state.low.view[:n_ok], lows)
   return shifts.combine(row_N[None], [(k, r[None]) for k, r in zip(steps, rows)], params.shift.penalty)[0]
 

@@ -19,8 +19,9 @@ from lcd_jax.eval.protocol import effective_exclude
 
 
 def run_sweep(model, dataset, config, points: list[dict], *, exclude: int | None = None,
-              calibration=None, progress: bool = True) -> dict:
-  """{"rows": [metrics of each point + its overrides], "single_stage": metrics of the plain argmax search}."""
+              calibration=None, centre_on_map: bool = True, progress: bool = True) -> dict:
+  """{"rows": [metrics of each point + its overrides], "single_stage": metrics of the plain argmax search}.
+  centre_on_map: as in `process_sequence` (cross-traversal data)."""
   require(len(points) > 0, "the sweep config's get_sweep() returned no points")
   require(dataset.gt is not None, f"{dataset.name}: a sweep needs ground truth")
   cross = dataset.protocol == CROSS_TRAVERSAL
@@ -46,7 +47,7 @@ def run_sweep(model, dataset, config, points: list[dict], *, exclude: int | None
             f"(mode, shift_steps, shift_fraction); vary them in separate sweeps")
     if base.center is not None:
       det.set_center(*base.center)
-    r = process_sequence(det, features=feats, query_features=qfeats, progress=False)
+    r = process_sequence(det, features=feats, query_features=qfeats, centre_on_map=centre_on_map, progress=False)
     center = det.center
     m = evaluate_result(r, dataset, exclude=int(config.exclude))
     rows.append({**point, **m})
