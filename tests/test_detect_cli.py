@@ -210,13 +210,18 @@ def test_a_calibration_saved_with_another_quantile_is_refitted(tmp_path, monkeyp
   path.write_text(json.dumps({"thresholds": {"verified": 9.0}, "quantile": 0.5,
                               "settings": calibration._settings(config)}))
   t, source = calibration.threshold_for(str(tmp_path), model, config, (96, 336), progress=False)
-  assert (t, len(fits)) == (3.25, 1) and json.load(open(path))["quantile"] == calibration.QUANTILE
+  assert (t, len(fits)) == (3.25, 1)
+  assert [f["quantile"] for f in json.load(open(path))["fits"]] == [calibration.QUANTILE]   # the old fit replaced
   t, _ = calibration.threshold_for(str(tmp_path), model, config, (96, 336), progress=False)
   assert (t, len(fits)) == (3.25, 1)   # reused
   # The automatic length's rule is part of the settings a threshold holds for.
   fixed = config.copy_and_resolve_references()
   fixed.sequence = 15
   assert "auto_length" in calibration._settings(config) and "auto_length" not in calibration._settings(fixed)
+  # Other settings get a fit of their own beside the first; going back reuses the first.
+  calibration.threshold_for(str(tmp_path), model, fixed, (96, 336), progress=False)
+  calibration.threshold_for(str(tmp_path), model, config, (96, 336), progress=False)
+  assert len(fits) == 2 and len(json.load(open(path))["fits"]) == 2
 
 
 def test_the_word_vocabulary_is_learnt_once_on_the_training_frames_and_kept(workdir, monkeypatch):

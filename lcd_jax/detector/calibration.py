@@ -6,7 +6,9 @@ the scores of false candidates (a wrong match, or any match of a query with no l
 the validation splits of the datasets the model was trained on, which it has not seen.
 Frames too small to verify (Nordland's 64 x 32) never get the bonus, so they have a
 threshold of their own ("unverified" beside "verified"). Both are stored in
-`<workdir>/detector_calibration.json` with the settings they hold for.
+`<workdir>/detector_calibration.json` with the settings they hold for; the file keeps the last
+`MAX_FITS` fits, one per settings (e.g. with and without sequence matching), so alternating
+between ordered and unordered data does not refit each time.
 
 The word row's vocabulary (word_row.py) is learnt on the same training frames that centre the
 features, from the verification's ORB descriptors, and stored beside it in
@@ -38,6 +40,7 @@ FILE = "detector_calibration.json"
 VOCABULARY_FILE = "word_vocabulary.npz"
 VOCABULARY_SIZE = 500
 QUANTILE = 0.995      # the demo's model on world 4: precision 0.987 at recall 0.255 (at weight 2, 0.99: 0.935 at 0.318)
+MAX_FITS = 8         # settings kept in one calibration file
 MAX_QUERIES = 1500    # per dataset part: enough for a 0.5% quantile, a few seconds each
 SCORING = 2          # raised when the detector's scores change under the same settings (2: traversal centring)
 KEYS = ("mode", "sequence", "verify_top_k", "verify_weight", "size_correction", "shift_steps", "shift_fraction",
@@ -146,17 +149,20 @@ def threshold_for(workdir: str, model, config, image_size, *, progress: bool = T
   """(threshold for frames of `image_size`, where it came from): `<workdir>/detector_calibration.json`
   when it holds for `config`'s settings, else fitted now and written there (atomically)."""
   path = os.path.join(workdir, FILE)
-  saved = None
+  fits = []
   if os.path.exists(path):
     with open(path) as f:
-      saved = json.load(f)
-    if saved.get("settings") != _settings(config) or saved.get("quantile") != QUANTILE or "thresholds" not in saved:
-      saved = None
+      data = json.load(f)
+    fits = data.get("fits", [data])   # a file of one fit (written before 2026-12-22) is a list of one
+  settings = _settings(config)
+  holds = lambda fit: fit.get("settings") == settings and fit.get("quantile") == QUANTILE and "thresholds" in fit
+  saved = next((fit for fit in fits if holds(fit)), None)
   if saved is None:
     print(f"detector: calibrating the threshold on {model.config.data} (validation splits) -> {path}",
           file=sys.stderr)
     saved = fit_threshold(model, config, progress=progress, encoder=encoder)
-    atomic_write_json(path, saved)
+    others = [fit for fit in fits if fit.get("settings") != settings]
+    atomic_write_json(path, {"fits": (others + [saved])[-MAX_FITS:]})
   kind = _kind(config, image_size)
   if kind in saved["thresholds"]:
     return float(saved["thresholds"][kind]), f"{path} ({kind})"
