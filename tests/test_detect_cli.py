@@ -224,6 +224,26 @@ def test_a_calibration_saved_with_another_quantile_is_refitted(tmp_path, monkeyp
   assert len(fits) == 2 and len(json.load(open(path))["fits"]) == 2
 
 
+def test_frames_too_small_to_verify_get_the_calibration_frames_scored_unverified(tmp_path, monkeypatch):
+  """Where the calibration data holds only frames that can be verified, frames too small for ORB
+  get the threshold of the same data scored without verification (a fit of its own), not the
+  verified one, which their scores could never reach."""
+  import types
+  from lcd_jax.detector import calibration
+  config = default_config()
+
+  def fake_fit(model, cfg, **kwargs):
+    kind = "verified" if cfg.geometric.enabled else "unverified"
+    return {"thresholds": {kind: 3.5 if cfg.geometric.enabled else 1.75}, "quantile": calibration.QUANTILE,
+            "settings": calibration._settings(cfg)}
+
+  monkeypatch.setattr(calibration, "fit_threshold", fake_fit)
+  model = types.SimpleNamespace(config=types.SimpleNamespace(data="synthetic:frames=50"))
+  assert calibration.threshold_for(str(tmp_path), model, config, (96, 336), progress=False)[0] == 3.5
+  t, source = calibration.threshold_for(str(tmp_path), model, config, (32, 64), progress=False)
+  assert t == 1.75 and "scored without verification" in source
+
+
 def test_the_word_vocabulary_is_learnt_once_on_the_training_frames_and_kept(workdir, monkeypatch):
   """`<workdir>/word_vocabulary.npz` is learnt from the model's training frames, reused while its
   ORB settings hold, learnt again when they change, and not made for a config without the word row."""

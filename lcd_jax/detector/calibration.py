@@ -147,8 +147,25 @@ def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool =
 def threshold_for(workdir: str, model, config, image_size, *, progress: bool = True,
                   encoder: FeatureEncoder | None = None) -> tuple[float, str]:
   """(threshold for frames of `image_size`, where it came from): `<workdir>/detector_calibration.json`
-  when it holds for `config`'s settings, else fitted now and written there (atomically)."""
+  when it holds for `config`'s settings, else fitted now and written there (atomically). Frames too
+  small to verify, where the calibration data has none: its frames scored without verification."""
   path = os.path.join(workdir, FILE)
+  saved = _fit_for(path, model, config, progress, encoder)
+  kind = _kind(config, image_size)
+  if kind == "unverified" and kind not in saved["thresholds"]:
+    plain = config.copy_and_resolve_references()
+    plain.geometric.enabled = False
+    saved = _fit_for(path, model, plain, progress, encoder)
+    return float(saved["thresholds"][kind]), f"{path} (unverified: its frames scored without verification)"
+  if kind in saved["thresholds"]:
+    return float(saved["thresholds"][kind]), f"{path} ({kind})"
+  other = next(iter(saved["thresholds"]))
+  return float(saved["thresholds"][other]), f"{path} ({other}: no {kind} frames in the calibration data)"
+
+
+def _fit_for(path: str, model, config, progress: bool, encoder) -> dict:
+  """The fit in the calibration file at `path` that holds for `config`, else one fitted now and
+  written there beside the others."""
   fits = []
   if os.path.exists(path):
     with open(path) as f:
@@ -163,11 +180,7 @@ def threshold_for(workdir: str, model, config, image_size, *, progress: bool = T
     saved = fit_threshold(model, config, progress=progress, encoder=encoder)
     others = [fit for fit in fits if fit.get("settings") != settings]
     atomic_write_json(path, {"fits": (others + [saved])[-MAX_FITS:]})
-  kind = _kind(config, image_size)
-  if kind in saved["thresholds"]:
-    return float(saved["thresholds"][kind]), f"{path} ({kind})"
-  other = next(iter(saved["thresholds"]))
-  return float(saved["thresholds"][other]), f"{path} ({other}: no {kind} frames in the calibration data)"
+  return saved
 
 
 def make_detector(model, config, *, workdir: str | None = None, threshold: float | None = None,
