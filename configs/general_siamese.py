@@ -1,14 +1,14 @@
 """The general place descriptor: one Siamese embedding trained on many kinds of place, fused
 with HOG at two cell sizes, each part whitened on the training pairs.
 
-lcd train --config configs/general_siamese.py --workdir runs/general          # worlds 1-3 (the demo)
+lcd train --config configs/general_siamese.py --workdir runs/general          # nine worlds (the demo)
 lcd train --config configs/general_siamese.py --workdir runs/general_real --config.num_steps=1600 \
     "--config.data=$WORLDS;nordland:$S/nordland64/nordland64_A.npz;vprbench:$S/sped607,size=74x99"
     # WORLDS as below, S=../shared/datasets: also Nordland A's and SPED's first four fifths
 lcd eval --workdir runs/general --dataset SPEC --seq 15 --verify 5
 
 Places it must recognise are places it has never seen (other buildings, seasons, day and
-night), so it learns from several procedural worlds (seeds 1-3; the demo tests on seed 0)
+night), so it learns from nine procedural worlds (TRAINING_SEEDS; the demo tests on seed 0)
 and, where ../shared is present, from real cross-condition pairs. Every image is resized to
 64 x 128, a middle ground between the world's 96 x 336 and SPED's ~74 x 99 (HOG there:
 world 1 R@1 0.488 vs 0.529 at 96 x 336; SPED's first fifths 0.506 vs 0.494 at 64 x 96),
@@ -29,7 +29,11 @@ import ml_collections
 
 from lcd_jax.config_utils import load_module
 
-WORLDS = "synthetic:frames=2000,seed=1;synthetic:frames=2000,seed=2;synthetic:frames=2000,seed=3"   # val fifths have loops
+# Nine worlds: seed 0 is the demo's test world, 4-6 tuning and 7-9 check worlds. More places taught more:
+# 3 -> 9 worlds at 300 steps lifted R@1 on world 4 0.494 -> 0.533, SPED val 0.628 -> 0.669, Nordland val
+# 0.515 -> 0.526 (experiments/2026-12-22_traversal_centring.md). 2000 frames each, so val fifths have loops.
+TRAINING_SEEDS = (1, 2, 3, 10, 11, 12, 13, 14, 15)
+WORLDS = ";".join(f"synthetic:frames=2000,seed={s}" for s in TRAINING_SEEDS)
 
 
 def get_config() -> ml_collections.ConfigDict:

@@ -42,6 +42,7 @@ VOCABULARY_SIZE = 500
 QUANTILE = 0.995      # the demo's model on world 4: precision 0.987 at recall 0.255 (at weight 2, 0.99: 0.935 at 0.318)
 MAX_FITS = 8         # settings kept in one calibration file
 MAX_QUERIES = 1500    # per dataset part: enough for a 0.5% quantile, a few seconds each
+MAX_PARTS = 3         # of each kind (verified or not, in-sequence or across traversals): the first ones
 SCORING = 2          # raised when the detector's scores change under the same settings (2: traversal centring)
 KEYS = ("mode", "sequence", "verify_top_k", "verify_weight", "size_correction", "shift_steps", "shift_fraction",
         "shift_penalty", "center", "mask", "fill")
@@ -112,6 +113,13 @@ def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool =
                           "to calibrate the detector on; pass --threshold T (or --config.threshold=T)")
   if int(config.sequence) != 1 and any(ds.ordered for ds in parts):
     parts = [ds for ds in parts if ds.ordered]   # sets of place pairs (VPR-Bench) are not streams to match in order
+  counts, kept = {}, []
+  for ds in parts:   # a few parts of each kind hold enough false candidates; more would only cost time
+    key = (_kind(config, ds.image_size), ds.protocol)
+    counts[key] = counts.get(key, 0) + 1
+    if counts[key] <= MAX_PARTS:
+      kept.append(ds)
+  parts = kept
   cfg = config.copy_and_resolve_references()
   cfg.threshold = -1e9   # every candidate verified: the scores as they would be just above the threshold
   false_scores, names = {"verified": [], "unverified": []}, []
