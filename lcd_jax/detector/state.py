@@ -243,7 +243,8 @@ def query_mean(params: DetectorParams, state: DetectorState, low, high) -> tuple
   queries' running mean, this frame included, shrunk towards the map's mean with the weight of
   `MEAN_PRIOR_FRAMES` frames. So what the query traversal's condition (night, winter) adds to
   every frame is removed online, as `lcd eval` removes it (eval.baselines.traversal_means). The
-  real-data model's single image on SPED val, R@1: 0.769 against 0.736 on the map's mean alone
+  real-data model's single image on SPED val, R@1: 0.736 with every frame on the training frames'
+  mean, 0.769 with the queries on theirs, 0.777 with the map also on its own
   (experiments/2026-12-22_traversal_centring.md)."""
   if params.center != "mean" or state.mu is None:
     return None
