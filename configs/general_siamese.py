@@ -3,8 +3,10 @@ with HOG at two cell sizes, each part whitened on the training pairs.
 
 lcd train --config configs/general_siamese.py --workdir runs/general          # nine worlds (the demo)
 lcd train --config configs/general_siamese.py --workdir runs/general_real --config.num_steps=1600 \
-    "--config.data=$WORLDS;nordland:$S/nordland64/nordland64_A.npz;vprbench:$S/sped607,size=74x99"
-    # WORLDS as below, S=../shared/datasets: also Nordland A's and SPED's first four fifths
+    "--config.data=$W3;nordland:$S/nordland64/nordland64_A.npz;vprbench:$S/sped607,size=74x99"
+    # W3 = worlds 1-3 (synthetic:frames=2000,seed=1;...seed=2;...seed=3), S=../shared/datasets: also
+    # Nordland A's and SPED's first four fifths. Beside real data, three worlds beat all nine on the
+    # real validation sets (R@1 SPED 0.777 vs 0.752, Nordland 0.597 vs 0.569; experiments/2026-12-22_traversal_centring.md)
 lcd eval --workdir runs/general --dataset SPEC --seq 15 --verify 5
 
 Places it must recognise are places it has never seen (other buildings, seasons, day and
