@@ -1,7 +1,7 @@
 """The main job on the built-in procedural world (`make demo`, `lcd demo`).
 
 Trains the general place descriptor (`configs/general_siamese.py`: a Siamese triplet
-embedding fused with HOG, whitened) on three procedural worlds (seeds 1-3), then scores
+embedding fused with HOG, whitened) on nine procedural worlds (its TRAINING_SEEDS), then scores
 it per PROTOCOL.md on a world it has never seen (seed 0) beside the classic baselines (HOG
 also after shift search, sequence matching and geometric re-ranking, the detector's stages:
 `lcd eval --seq 15 --verify 5 --shift 2`), streams that world through the online detector
