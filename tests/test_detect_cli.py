@@ -242,6 +242,10 @@ def test_frames_too_small_to_verify_get_the_calibration_frames_scored_unverified
   assert calibration.threshold_for(str(tmp_path), model, config, (96, 336), progress=False)[0] == 3.5
   t, source = calibration.threshold_for(str(tmp_path), model, config, (32, 64), progress=False)
   assert t == 1.75 and "scored without verification" in source
+  # A damaged file is fitted again over, with a one-line note, not a traceback.
+  (tmp_path / calibration.FILE).write_text("{")
+  assert calibration.threshold_for(str(tmp_path), model, config, (96, 336), progress=False)[0] == 3.5
+  assert json.load(open(tmp_path / calibration.FILE))["fits"][0]["thresholds"] == {"verified": 3.5}
 
 
 def test_the_word_vocabulary_is_learnt_once_on_the_training_frames_and_kept(workdir, monkeypatch):

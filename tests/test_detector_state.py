@@ -274,6 +274,8 @@ def test_queries_of_another_traversal_are_centred_on_their_own_running_mean(enco
   assert state.query_sums[2] == len(order)
   np.testing.assert_allclose(S.query_mean(params, state, q_low[0], q_high[0])[0],
                              (q_low.sum(0) + q_low[0] + 10 * places_low.mean(0)) / (len(order) + 11), rtol=1e-5)
+  fresh = S.new_query_traversal(state)   # another traversal's queries: a running mean of their own
+  assert fresh.query_sums is None and fresh.query_history == () and fresh.low is state.low
   restored = mapstore.from_arrays(params, *saved, "mem", d_low, d_high)
   for i in range(15, len(order)):
     restored, lk = S.query(params, restored, q_low[i], q_high[i], max_frame=9, query_t=i, in_sequence=False)

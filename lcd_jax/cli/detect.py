@@ -59,8 +59,8 @@ def add_arguments(p):
   p.add_argument("--geometric", action="store_true", help="verify loops with ORB + RANSAC fundamental matrix")
   p.add_argument("--calibrate", default="train",
                  help="frames for the feature centring mean: train (the model's training data, default; across "
-                      "traversals the map's own frames, and each query on the queries' running mean), "
-                      "none (the stream's first frames), or a dataset spec")
+                      "traversals the map's own frames), none (the stream's first frames), or a dataset spec; "
+                      "across traversals each query is centred on the queries' running mean, shrunk to it")
   p.add_argument("--save-map", help="save the map (atomically) here at the end")
   p.add_argument("--load-map", help="resume from a saved map (frames continue its stream)")
   p.add_argument("--sweep", help="a sweep config (get_sweep() -> alpha/gamma points): print seed 001's Table I")
@@ -181,7 +181,7 @@ def run(args) -> int:
     threshold_source = "map"
   if len(det) == 0:
     from lcd_jax.detector.evaluate import evaluate_result, metrics_row, process_sequence
-    # A centring the user chose holds across traversals too; by default the map is centred on its own mean.
+    # A mean the user chose centres the map across traversals too; by default the map's own mean does.
     r = process_sequence(det, dataset.frames, dataset.queries if cross else None, online=not args.batch,
                          centre_on_map=args.calibrate == "train", progress=progress)
     rows = [(i, r.candidates[i], r.scores[i], r.verified[i]) for i in range(len(r.candidates)) if r.candidates[i] >= 0]

@@ -43,7 +43,7 @@ QUANTILE = 0.995      # the demo's model on world 4: precision 0.987 at recall 0
 MAX_FITS = 8         # settings kept in one calibration file
 MAX_QUERIES = 1500    # per dataset part: enough for a 0.5% quantile, a few seconds each
 MAX_PARTS = 3         # of each kind (verified or not, in-sequence or across traversals): the first ones
-SCORING = 2          # raised when the detector's scores change under the same settings (2: traversal centring)
+SCORING = 3          # raised when the thresholds change under the same settings (2: traversal centring, 3: MAX_PARTS)
 KEYS = ("mode", "sequence", "verify_top_k", "verify_weight", "size_correction", "shift_steps", "shift_fraction",
         "shift_penalty", "center", "mask", "fill")
 
@@ -176,9 +176,15 @@ def _fit_for(path: str, model, config, progress: bool, encoder) -> dict:
   written there beside the others."""
   fits = []
   if os.path.exists(path):
-    with open(path) as f:
-      data = json.load(f)
-    fits = data.get("fits", [data])   # a file of one fit (written before 2026-12-22) is a list of one
+    try:
+      with open(path) as f:
+        data = json.load(f)
+    except (OSError, ValueError) as e:   # fitted again below, over it
+      print(f"detector: {path} is unreadable ({type(e).__name__}); calibrating again", file=sys.stderr)
+      data = {}
+    fits = data.get("fits", [data]) if isinstance(data, dict) else []   # one fit (before 2026-12-22): a list of one
+    fits = [fit for fit in fits if isinstance(fit, dict) and isinstance(fit.get("settings"), dict)
+            and fit["settings"].get("scoring") == SCORING]   # fits of an older scoring never hold again
   settings = _settings(config)
   holds = lambda fit: fit.get("settings") == settings and fit.get("quantile") == QUANTILE and "thresholds" in fit
   saved = next((fit for fit in fits if holds(fit)), None)

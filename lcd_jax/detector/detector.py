@@ -226,6 +226,12 @@ class LoopDetector:
     low, high = self.encoder.many(filled)
     self.set_center(low.mean(0), high.mean(0))
 
+  def new_query_traversal(self) -> None:
+    """Queries that follow belong to another traversal of the map (e.g. the night after the
+    winter): their running mean, sequence rows and word agreement start afresh."""
+    self._flush()
+    self._update(det_state.new_query_traversal(self._state))
+
   def set_center(self, mu_low, mu_high) -> None:
     """Sets the centring mean directly (raw, uncentred feature space)."""
     d_low, d_high = self.encoder.dims

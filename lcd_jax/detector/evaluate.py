@@ -24,6 +24,7 @@ from lcd_jax.data import mixture
 from lcd_jax.data.dataset import IN_SEQUENCE
 from lcd_jax.detector import masking
 from lcd_jax.errors import require
+from lcd_jax.eval.baselines import MEAN_PRIOR_FRAMES
 from lcd_jax.eval.protocol import evaluate_candidates, evaluate_similarity, true_positive_mask
 
 
@@ -95,7 +96,10 @@ def process_sequence(detector, frames=None, queries=None, *, features: Features 
     require(frames is not None, "online=True streams images: pass frames")
   elif features is None:
     features = encode_frames(detector, frames, progress=False)
-  if cross and centre_on_map and detector.config.center == "mean":
+  n_all = (len(frames) if frames is not None else len(features.low)) + (
+      len(queries) if queries is not None else len(query_features.low) if query_features is not None else 0)
+  # With fewer frames than the mean's prior in all, a map's own mean is mostly those frames (as in lcd eval).
+  if cross and centre_on_map and detector.config.center == "mean" and n_all > MEAN_PRIOR_FRAMES:
     if online:
       detector.calibrate(frames)
     else:
@@ -185,6 +189,7 @@ def resume_stream(detector, dataset, *, progress: bool = True) -> list[tuple]:
   as_row = lambda q, d: (q, d.match, d.score, -1 if d.verified is None else int(d.verified))
   if dataset.queries is not None:
     detector.masker.reset()
+    detector.new_query_traversal()   # these queries are a traversal of their own, not the saved one's
     for i, frame in enumerate(tqdm(dataset.queries, desc="detect", unit="frame", disable=not progress)):
       d = detector.query(frame)
       if d is not None:

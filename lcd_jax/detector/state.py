@@ -251,12 +251,21 @@ def query_mean(params: DetectorParams, state: DetectorState, low, high) -> tuple
   (mu_low, mu_high), w = state.mu, MEAN_PRIOR_FRAMES
   s_low, s_high, n = state.query_sums if state.query_sums is not None else (0.0, 0.0, 0)
   low, high = np.asarray(low, np.float32).reshape(-1), np.asarray(high, np.float32).reshape(-1)
-  return (s_low + low + w * mu_low) / (n + 1 + w), (s_high + high + w * mu_high) / (n + 1 + w)
+  return ((s_low + low + w * mu_low) / (n + 1 + w)).astype(np.float32), \
+      ((s_high + high + w * mu_high) / (n + 1 + w)).astype(np.float32)
+
+
+def new_query_traversal(state: DetectorState) -> DetectorState:
+  """The state for queries of another traversal of the same map: their running mean, sequence
+  rows, word agreement and consistency streak start afresh (the map is kept)."""
+  return dataclasses.replace(state, query_sums=None, query_history=(), query_agreement=(0, 0), streak=0,
+                             last_query=None)
 
 
 def _with_query(state: DetectorState, low, high) -> DetectorState:
-  """The state with a cross-traversal query's raw features added to the queries' running sums."""
-  low, high = np.asarray(low, np.float32).reshape(-1), np.asarray(high, np.float32).reshape(-1)
+  """The state with a cross-traversal query's raw features added to the queries' running sums
+  (float64: a long traversal's sums must not lose its late frames)."""
+  low, high = np.asarray(low, np.float64).reshape(-1), np.asarray(high, np.float64).reshape(-1)
   s_low, s_high, n = state.query_sums if state.query_sums is not None else (0.0, 0.0, 0)
   return dataclasses.replace(state, query_sums=(s_low + low, s_high + high, n + 1))
 

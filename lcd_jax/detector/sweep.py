@@ -56,7 +56,7 @@ def run_sweep(model, dataset, config, points: list[dict], *, exclude: int | None
   for name in ("low", "high"):
     db, q = getattr(feats, name), None if qfeats is None else getattr(qfeats, name)
     single[f"raw_{name}"] = single_stage(db, dataset, low_q=q, exclude=ex)
-    if center is not None:   # the detector's own centring (calibration or warm-up mean)
+    if center is not None:   # the detector's mean (calibration, warm-up or, across traversals, the map's), for both sides
       mu = center[0] if name == "low" else center[1]
       c = lambda z: None if z is None else (z - mu) / np.linalg.norm(z - mu, axis=1, keepdims=True)
       single[f"centred_{name}"] = single_stage(c(db), dataset, low_q=c(q), exclude=ex)
