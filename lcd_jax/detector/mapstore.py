@@ -166,8 +166,8 @@ def from_arrays(params: det_state.DetectorParams, header: dict, arrays: dict, pa
   if "query_sum_low" in arrays:
     require(arrays["query_sum_low"].shape == (d_low,) and arrays["query_sum_high"].shape == (d_high,),
             f"{path}: the map's query sums disagree with the model's feature sizes (corrupt file); rebuild the map")
-    state = dataclasses.replace(state, query_sums=(np.asarray(arrays["query_sum_low"], np.float32),
-                                                   np.asarray(arrays["query_sum_high"], np.float32),
+    state = dataclasses.replace(state, query_sums=(np.asarray(arrays["query_sum_low"], np.float64),
+                                                   np.asarray(arrays["query_sum_high"], np.float64),
                                                    int(header.get("query_count", 0))))
   if header.get("version", VERSION) < 3 and state.ref_pending and k and params.keyframe_feature == "low":
     state = dataclasses.replace(state, ref=np.array(state.low.view[int(kf[-1])]))   # what version 3 keeps there
