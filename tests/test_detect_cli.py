@@ -248,6 +248,21 @@ def test_frames_too_small_to_verify_get_the_calibration_frames_scored_unverified
   assert json.load(open(tmp_path / calibration.FILE))["fits"][0]["thresholds"] == {"verified": 3.5}
 
 
+def test_a_model_without_its_training_data_centres_on_the_stream(workdir, monkeypatch, capsys):
+  """Training frames that cannot be read leave the detector on its warm-up mean, and say why."""
+  from lcd_jax import api
+  from lcd_jax.detector import calibration
+  from lcd_jax.errors import LcdError
+
+  def gone(model, spec):
+    raise LcdError("/nonexistent/part.npz: file not found")
+
+  monkeypatch.setattr(calibration, "calibration_frames", gone)
+  det, source = calibration.make_detector(api.load(workdir), default_config(), threshold=3.0, progress=False)
+  assert det.center is None and source == "given"
+  assert "centring on the stream's first 50 frames" in capsys.readouterr().err
+
+
 def test_the_word_vocabulary_is_learnt_once_on_the_training_frames_and_kept(workdir, monkeypatch):
   """`<workdir>/word_vocabulary.npz` is learnt from the model's training frames, reused while its
   ORB settings hold, learnt again when they change, and not made for a config without the word row."""

@@ -220,7 +220,12 @@ def make_detector(model, config, *, workdir: str | None = None, threshold: float
         print(f"detector: threshold {float(config.threshold)} from the config: {e}", file=sys.stderr)
   det = LoopDetector(config, encoder, vocabulary=vocabulary)
   if det.config.center == "mean":
-    frames = calibration_frames(model, centre_frames)
+    try:
+      frames = calibration_frames(model, centre_frames)
+    except LcdError as e:   # e.g. the training data is not on this machine: the warm-up mean instead
+      frames = None
+      print(f"detector: centring on the stream's first {int(det.config.center_frames)} frames (across traversals: "
+            f"the map's), for the centring frames are not readable: {e}", file=sys.stderr)
     if frames is not None:
       det.calibrate(frames)
   return det, source
