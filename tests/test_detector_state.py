@@ -272,7 +272,7 @@ def test_queries_of_another_traversal_are_centred_on_their_own_running_mean(enco
       saved = mapstore.to_arrays(state)
   assert (np.array(matches[20:]) == order[20:]).all()
   assert state.query_sums[2] == len(order)
-  np.testing.assert_allclose(S.query_mean(params, state, q_low[0], q_high[0])[0],
+  np.testing.assert_allclose(S.query_mean(params, S.with_query(params, state, q_low[0], q_high[0]))[0],
                              (q_low.sum(0) + q_low[0] + 10 * places_low.mean(0)) / (len(order) + 11), rtol=1e-5)
   fresh = S.new_query_traversal(state)   # another traversal's queries: a running mean of their own
   assert fresh.query_sums is None and fresh.query_history == () and fresh.low is state.low

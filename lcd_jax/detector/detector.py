@@ -403,7 +403,7 @@ class LoopDetector:
     """The index's first-stage hits for a frame on the host (None: nothing to search), centred as
     `det_state.query` centres it."""
     p, s = self.params, self._state
-    mu = None if in_sequence else det_state.query_mean(p, s, low, high)
+    mu = None if in_sequence else det_state.query_mean(p, det_state.with_query(p, s, low, high))
     low_c, high_c = det_state.centred(p, s, low, high, mu)
     if p.mode == "two_tier":
       n_ok = det_state.keyframes_by(s, max_frame)

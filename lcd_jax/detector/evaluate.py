@@ -15,6 +15,7 @@ map first, then every query frame is looked up (no exclusion window).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import numpy as np
@@ -61,11 +62,19 @@ def calibration_frames(model, spec: str = "train", n: int = 512) -> np.ndarray |
     return None
   size = tuple(int(v) for v in model.config.model.input_size)
   if spec == "train":
-    images = mixture.all_images(model.config.data, size, split=model.config.split)
-  else:
-    images = mixture.all_images(spec, size)
+    return _evenly_spaced(str(model.config.data), str(model.config.split), size, n)
+  return _evenly_spaced(spec, None, size, n)
+
+
+@functools.lru_cache(maxsize=4)
+def _evenly_spaced(data: str, split: str | None, size: tuple, n: int) -> np.ndarray:
+  """`calibration_frames`, read-only and loaded once: the same frames learn the word vocabulary,
+  calibrate the threshold and centre the features (nine procedural worlds render in ~9 s)."""
+  images = mixture.all_images(data, size) if split is None else mixture.all_images(data, size, split=split)
   idx = np.unique(np.linspace(0, len(images) - 1, min(n, len(images))).astype(int))
-  return images[idx]
+  frames = images[idx]
+  frames.flags.writeable = False
+  return frames
 
 
 def encode_frames(detector, frames: np.ndarray, *, keep_images: bool | None = None,
@@ -96,20 +105,18 @@ def process_sequence(detector, frames=None, queries=None, *, features: Features 
     require(frames is not None, "online=True streams images: pass frames")
   elif features is None:
     features = encode_frames(detector, frames, progress=False)
-  n_all = (len(frames) if frames is not None else len(features.low)) + (
-      len(queries) if queries is not None else len(query_features.low) if query_features is not None else 0)
-  # With fewer frames than the mean's prior in all, a map's own mean is mostly those frames (as in lcd eval).
-  if cross and centre_on_map and detector.config.center == "mean" and n_all > MEAN_PRIOR_FRAMES:
-    if online:
-      detector.calibrate(frames)
-    else:
-      detector.set_center(features.low.mean(0), features.high.mean(0))
   if cross and not online and query_features is None:
     # Queries are a stream of their own: the motion masker must not carry the last database frame over.
     detector.masker.reset()
     query_features = encode_frames(detector, queries)
   n_db = len(frames) if online else len(features.low)
   n_q = (len(queries) if online else len(query_features.low)) if cross else n_db
+  # With fewer frames than the mean's prior in all, a map's own mean is mostly those frames (as in lcd eval).
+  if cross and centre_on_map and detector.config.center == "mean" and n_db + n_q > MEAN_PRIOR_FRAMES:
+    if online:
+      detector.calibrate(frames)
+    else:
+      detector.set_center(features.low.mean(0), features.high.mean(0))
   cand = np.full(n_q, -1, np.int64)
   score = np.full(n_q, -np.inf)
   raw_c = np.full(n_q, -1, np.int64)

@@ -238,9 +238,9 @@ def centred(params: DetectorParams, state: DetectorState, low, high, mu=None) ->
   return (low, low) if params.data_h == "low" else (low, high)
 
 
-def query_mean(params: DetectorParams, state: DetectorState, low, high) -> tuple | None:
-  """The mean a cross-traversal query (raw features) is centred on, or None (not centred): the
-  queries' running mean, this frame included, shrunk towards the map's mean with the weight of
+def query_mean(params: DetectorParams, state: DetectorState) -> tuple | None:
+  """The mean a cross-traversal query is centred on once `with_query` has counted it, or None (not
+  centred): the queries' running mean, shrunk towards the map's mean with the weight of
   `MEAN_PRIOR_FRAMES` frames. So what the query traversal's condition (night, winter) adds to
   every frame is removed online, as `lcd eval` removes it (eval.baselines.traversal_means). The
   real-data model's single image on SPED val, R@1: 0.736 with every frame on the training frames'
@@ -250,9 +250,7 @@ def query_mean(params: DetectorParams, state: DetectorState, low, high) -> tuple
     return None
   (mu_low, mu_high), w = state.mu, MEAN_PRIOR_FRAMES
   s_low, s_high, n = state.query_sums if state.query_sums is not None else (0.0, 0.0, 0)
-  low, high = np.asarray(low, np.float32).reshape(-1), np.asarray(high, np.float32).reshape(-1)
-  return ((s_low + low + w * mu_low) / (n + 1 + w)).astype(np.float32), \
-      ((s_high + high + w * mu_high) / (n + 1 + w)).astype(np.float32)
+  return ((s_low + w * mu_low) / (n + w)).astype(np.float32), ((s_high + w * mu_high) / (n + w)).astype(np.float32)
 
 
 def new_query_traversal(state: DetectorState) -> DetectorState:
@@ -262,9 +260,11 @@ def new_query_traversal(state: DetectorState) -> DetectorState:
                              last_query=None)
 
 
-def _with_query(state: DetectorState, low, high) -> DetectorState:
+def with_query(params: DetectorParams, state: DetectorState, low, high) -> DetectorState:
   """The state with a cross-traversal query's raw features added to the queries' running sums
-  (float64: a long traversal's sums must not lose its late frames)."""
+  (float64: a long traversal's sums must not lose its late frames); as it was when not centred."""
+  if params.center != "mean" or state.mu is None:
+    return state
   low, high = np.asarray(low, np.float64).reshape(-1), np.asarray(high, np.float64).reshape(-1)
   s_low, s_high, n = state.query_sums if state.query_sums is not None else (0.0, 0.0, 0)
   return dataclasses.replace(state, query_sums=(s_low + low, s_high + high, n + 1))
@@ -398,9 +398,9 @@ def query(params: DetectorParams, state: DetectorState, low, high, *, max_frame:
   state = dataclasses.replace(state, n_queries=q + 1)
   if state.pending and max_frame >= 0:   # a query needs the map: the warm-up ends here
     state = finish_warmup(params, state)
-  mu = None if in_sequence else query_mean(params, state, low, high)
-  if mu is not None:
-    state = _with_query(state, low, high)
+  if not in_sequence:
+    state = with_query(params, state, low, high)
+  mu = None if in_sequence else query_mean(params, state)
   if params.mode == "sequence":
     return _sequence_query(params, state, low, high, max_frame=max_frame, query_t=query_t, image=image,
                            in_sequence=in_sequence, orb=orb or OrbCache(params.geometry), shifted_low=shifted_low,
