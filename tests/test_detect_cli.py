@@ -55,6 +55,11 @@ def test_detect_writes_csv_json_and_map_then_resumes(workdir, tmp_path, capsys):
   for key in ("r_at_1", "r_at_100p", "ap", "accuracy", "precision", "recall"):
     assert 0.0 <= row[key] <= 1.0
   assert row["n_queries"] > 0 and row["ms_per_query"] > 0 and row["n_declared"] == len(body)
+  # R@100P stops at the first false alarm: the true loops scored above it are its recall.
+  first = row["first_false_alarms"]
+  assert first and first[0]["true_above"] == round(row["r_at_100p"] * row["n_queries"])
+  assert [f["score"] for f in first] == sorted((f["score"] for f in first), reverse=True)
+  assert all(f["match"] <= f["query"] - 20 for f in first)
   summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
   assert summary["map_frames"] == 240 and summary["loops"] == len(body)
 

@@ -243,3 +243,14 @@ def test_balanced_pairs_respect_neg_gap():
   neg = pairs[~labels]
   assert np.all(np.abs(neg[:, 0] - neg[:, 1]) >= 4)
   assert labels.sum() == len(neg)
+
+
+def test_first_false_alarms_are_listed_best_first_with_the_true_loops_above_them():
+  # descending: TP 0.9, FP 0.8 (query 2 -> 0), TP 0.7, FP 0.6 (query 4 -> 1, an empty GT row)
+  gt = diag_gt(5)
+  gt[4, 4] = False
+  r = run([0, 1, 0, 3, 1], [0.9, 0.7, 0.8, 0.7, 0.6], gt)
+  assert r["first_false"] == [{"query": 2, "match": 0, "score": 0.8, "true_above": 1},
+                              {"query": 4, "match": 1, "score": 0.6, "true_above": 3}]
+  assert r["r_at_100p"] == pytest.approx(0.25)
+  assert run([0, 1], [0.9, 0.8], diag_gt(2))["first_false"] == []

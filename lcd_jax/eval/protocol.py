@@ -17,6 +17,7 @@ from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
 from lcd_jax.errors import LcdError, require
 
 NO_CANDIDATE = -1
+FIRST_FALSE = 10   # false alarms listed per ranking (`first_false`)
 
 
 # --------------------------------------------------------------------------- loop closure
@@ -38,9 +39,11 @@ def evaluate_candidates(candidates_M, scores_M, gt, *, in_sequence: bool, tolera
   candidates_M: (M,) int, database index of the best match or -1 for none.
   scores_M: (M,) float, higher = more confident (ignored where candidate is -1).
   gt: (M, N) bool; for in-sequence data only its strictly lower triangle is used.
-  Returns r_at_1, r_at_100p, ap, n_queries, n_frames, n_declared and the PR curve
+  Returns r_at_1, r_at_100p, ap, n_queries, n_frames, n_declared, the PR curve
   (`thresholds` descending, `precision`, `recall`, `tp`, `fp`, one entry per
-  distinct score: queries with equal scores enter together).
+  distinct score: queries with equal scores enter together) and `first_false`: the
+  FIRST_FALSE highest-scoring false alarms, best first, each {query, match, score,
+  true_above: true loops scored strictly higher}.
   """
   gt = np.asarray(gt, bool)
   candidates_M = np.asarray(candidates_M, np.int64).reshape(-1)
@@ -82,10 +85,16 @@ def evaluate_candidates(candidates_M, scores_M, gt, *, in_sequence: bool, tolera
   r_at_100p = float(at_full_precision.max()) if len(at_full_precision) else 0.0
   ap = float(np.sum(precision * np.diff(np.r_[0.0, recall])))
   r_at_1 = float(tp_M[positive_M].sum() / n_pos) if n_pos else 0.0
+  # The highest-scoring false alarms set R@100P, so they are what to look at first.
+  false_order = order[~tp_M[order]][:FIRST_FALSE]
+  true_scores = scores_M[declared_M & tp_M]
+  first_false = [{"query": int(i), "match": int(candidates_M[i]), "score": float(scores_M[i]),
+                  "true_above": int(np.sum(true_scores > scores_M[i]))} for i in false_order]
   return {
       "r_at_1": r_at_1, "r_at_100p": r_at_100p, "ap": ap,
       "n_queries": n_pos, "n_frames": int(n), "n_declared": int(declared_M.sum()),
       "thresholds": thresholds, "precision": precision, "recall": recall, "tp": tp, "fp": fp,
+      "first_false": first_false,
   }
 
 
