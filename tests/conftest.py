@@ -12,8 +12,15 @@ import os
 if os.environ.get("LCD_TEST_XLA_OPTIMISE") != "1":  # before JAX starts; subprocesses inherit it
   os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_llvm_disable_expensive_passes=true --xla_backend_optimization_level=0").strip()
 
+import signal
+
 import numpy as np
 import pytest
+
+# A suite started in the background (`make test &`, nohup) inherits an ignored SIGINT, which the
+# Ctrl-C tests and the runs they start would keep ignoring; they need Python's own handler.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+  signal.signal(signal.SIGINT, signal.default_int_handler)
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHARED = os.environ.get("LCD_SHARED", os.path.join(REPO, "..", "shared"))
