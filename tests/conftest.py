@@ -8,17 +8,16 @@ users' runs do)."""
 from __future__ import annotations
 
 import os
+import signal
 
 if os.environ.get("LCD_TEST_XLA_OPTIMISE") != "1":  # before JAX starts; subprocesses inherit it
   os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_llvm_disable_expensive_passes=true --xla_backend_optimization_level=0").strip()
 
-import signal
-
 import numpy as np
 import pytest
 
-# A suite started in the background (`make test &`, nohup) inherits an ignored SIGINT, which the
-# Ctrl-C tests and the runs they start would keep ignoring; they need Python's own handler.
+# A suite started with `&` from a script or CI (no job control) inherits an ignored SIGINT, which
+# the Ctrl-C tests and the runs they start would keep ignoring; they need Python's own handler.
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
   signal.signal(signal.SIGINT, signal.default_int_handler)
 

@@ -246,11 +246,15 @@ def test_balanced_pairs_respect_neg_gap():
 
 
 def test_first_false_alarms_are_listed_best_first_with_the_true_loops_above_them():
-  # descending: TP 0.9, FP 0.8 (query 2 -> 0), TP 0.7, FP 0.6 (query 4 -> 1, an empty GT row)
+  # descending: TP 0.9, FP 0.8 (query 4 -> 1, an empty GT row), TP 0.7, FP 0.7 (query 2 -> 0, tied with the TP)
   gt = diag_gt(5)
   gt[4, 4] = False
-  r = run([0, 1, 0, 3, 1], [0.9, 0.7, 0.8, 0.7, 0.6], gt)
-  assert r["first_false"] == [{"query": 2, "match": 0, "score": 0.8, "true_above": 1},
-                              {"query": 4, "match": 1, "score": 0.6, "true_above": 3}]
-  assert r["r_at_100p"] == pytest.approx(0.25)
+  r = run([0, 1, 0, 3, 1], [0.9, 0.7, 0.7, 0.5, 0.8], gt)
+  assert r["first_false"] == [{"query": 4, "match": 1, "score": 0.8, "true_above": 1},
+                              {"query": 2, "match": 0, "score": 0.7, "true_above": 1}]
+  assert r["r_at_100p"] == pytest.approx(0.25)   # the first false alarm's true_above, over 4 queries
   assert run([0, 1], [0.9, 0.8], diag_gt(2))["first_false"] == []
+  # A tie with a true loop: they enter together, so no true loop lies above it (R@100P 0).
+  assert run([0, 0, 2, 3], [0.9, 0.9, 0.5, 0.5], diag_gt(4))["first_false"][0]["true_above"] == 0
+  many = run(np.zeros(30, int), np.linspace(1, 0, 30), diag_gt(30))["first_false"]
+  assert len(many) == P.FIRST_FALSE and [f["query"] for f in many] == list(range(1, P.FIRST_FALSE + 1))

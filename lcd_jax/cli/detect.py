@@ -186,7 +186,7 @@ def run(args) -> int:
                          centre_on_map=args.calibrate == "train", progress=progress)
     rows = [(i, r.candidates[i], r.scores[i], r.verified[i]) for i in range(len(r.candidates)) if r.candidates[i] >= 0]
     if dataset.gt is not None:
-      metrics = evaluate_result(r, dataset, exclude=int(det.config.exclude))
+      metrics = evaluate_result(r, dataset, exclude=int(det.config.exclude), curve=True)
     if not rows:
       _note_no_loop(det, r, threshold_source)
   else:

@@ -252,9 +252,9 @@ def evaluate_result(result: SequenceResult, dataset, *, exclude: int, tolerance:
 
   r_at_1 / r_at_100p / ap rank every query's best match by its score (PROTOCOL.md's threshold
   sweep; in two_tier / single mode the match before gamma and consistency, so the sweep plays
-  gamma's role); first_false lists that ranking's highest-scoring false alarms. reported_*,
-  precision, recall, accuracy and n_declared describe the loops the detector reports at its own
-  thresholds. curve=True adds `ranking`, the sweep's PR curve (arrays).
+  gamma's role). reported_*, precision, recall, accuracy and n_declared describe the loops the
+  detector reports at its own thresholds. curve=True adds `ranking`: the sweep's PR curve (arrays)
+  and its highest-scoring false alarms (`first_false`, protocol.evaluate_candidates).
   """
   require(dataset.gt is not None, f"{dataset.name}: no ground truth, so nothing can be scored")
   in_seq = dataset.protocol == IN_SEQUENCE
@@ -262,7 +262,7 @@ def evaluate_result(result: SequenceResult, dataset, *, exclude: int, tolerance:
   ranking = evaluate_candidates(result.raw_candidates, result.raw_scores, dataset.gt, in_sequence=in_seq,
                                 tolerance=tol)
   reported = evaluate_candidates(result.candidates, result.scores, dataset.gt, in_sequence=in_seq, tolerance=tol)
-  out = {k: ranking[k] for k in ("r_at_1", "r_at_100p", "ap", "n_queries", "n_frames", "first_false")}
+  out = {k: ranking[k] for k in ("r_at_1", "r_at_100p", "ap", "n_queries", "n_frames")}
   out.update(gated_accuracy(result.candidates, dataset.gt, in_sequence=in_seq, exclude=exclude, tolerance=tol))
   out.update({"reported_r_at_1": reported["r_at_1"], "reported_r_at_100p": reported["r_at_100p"],
               "reported_ap": reported["ap"], "ms_per_query": result.ms_per_query,
@@ -274,15 +274,16 @@ def evaluate_result(result: SequenceResult, dataset, *, exclude: int, tolerance:
 
 
 def metrics_row(metrics: dict, detector) -> dict:
-  """The `detector` row of an eval JSON (PROTOCOL.md's keys first, then the operating point)."""
+  """The `detector` row of an eval JSON (PROTOCOL.md's keys first, then the operating point and,
+  when `metrics` holds the ranking (evaluate_result(curve=True)), its first false alarms)."""
   row = {"method": "detector", **{k: round(float(metrics[k]), 6) for k in ("r_at_1", "r_at_100p", "ap")},
          "n_queries": int(metrics["n_queries"]), "ms_per_query": round(float(metrics["ms_per_query"]), 4),
          "threshold": round(float(detector.config.threshold), 4), "sequence": int(metrics["sequence"])}
   row.update({k: round(float(metrics[k]), 6) for k in ("precision", "recall", "accuracy", "reported_r_at_1",
                                                         "reported_r_at_100p", "reported_ap")})
   row.update(n_declared=int(metrics["n_declared"]), n_keyframes=int(metrics["n_keyframes"]))
-  # The ranking's first false alarms (query, matched map frame, score, true loops above it): what R@100P stops at.
-  row["first_false_alarms"] = [{**f, "score": round(f["score"], 4)} for f in metrics["first_false"]]
+  if "ranking" in metrics:   # its first false alarms (query, matched map frame, score): where R@100P stops
+    row["first_false_alarms"] = [{**f, "score": round(f["score"], 4)} for f in metrics["ranking"]["first_false"]]
   if detector.n_words:   # the word row's weight at the end of the stream, and the agreement that set it
     s = detector.state
     cross = s.query_agreement[1] > 0
