@@ -3,7 +3,7 @@
 for the CPU-kernel model as the loop's `shard_map` step; ExactIndex
 search sharded over the 4 devices equals brute force; the LCD_DISTRIBUTED start-up hook.
 
-Each check runs in a subprocess, because the device count is fixed when JAX starts."""
+The checks run in subprocesses, because the device count is fixed when JAX starts."""
 
 import json
 import os
@@ -92,12 +92,18 @@ for impl in ("xla", "cpu"):
                "batch_devices": len(b4["image"].sharding.device_set),
                "state_devices": len(jax.tree.leaves(s4.params)[0].sharding.device_set),
                "state_replicated": bool(jax.tree.leaves(s4.params)[0].sharding.is_fully_replicated)}
-print(json.dumps(out))
+RESULTS["train_step"] = out
 """
 
 
-def test_one_train_step_on_4_devices_equals_1_device():
-  out = _run(TRAIN_STEP)
+@pytest.fixture(scope="module")
+def on_4_devices() -> dict:
+  """The train-step, encode and search checks, run in one 4-device process (each JAX start costs seconds)."""
+  return _run("RESULTS = {}\n" + TRAIN_STEP + DATA_PARALLEL_ENCODE + SEARCH + "\nprint(json.dumps(RESULTS))\n")
+
+
+def test_one_train_step_on_4_devices_equals_1_device(on_4_devices):
+  out = on_4_devices["train_step"]
   for impl, r in out.items():
     assert r["batch_devices"] == 4 and r["state_devices"] == 4 and r["state_replicated"], (impl, r)
     assert r["moved"] > 0, f"{impl}: the step did not change the parameters"
@@ -140,12 +146,12 @@ for dtype in ("float32", "int8"):
                 "top1_brute": float(np.mean(i[:, 0] == brute[:, 0])), "exact_ids_brute": bool((i == brute).all()),
                 "devices": int(idx.mesh.devices.size), "chunk": idx.chunk,
                 "shard_rows": [int(sh.data.shape[0]) for sh in rows.addressable_shards]}
-print(json.dumps(out))
+RESULTS["search"] = out
 """
 
 
-def test_sharded_search_on_4_devices():
-  out = _run(SEARCH)
+def test_sharded_search_on_4_devices(on_4_devices):
+  out = on_4_devices["search"]
   for dtype, r in out.items():
     assert r["devices"] == 4 and r["chunk"] % 4 == 0, r
     assert len(r["shard_rows"]) == 4 and len(set(r["shard_rows"])) == 1, r   # rows split evenly
@@ -198,12 +204,12 @@ for impl in ("xla", "cpu"):
   z4 = lcd_jax.api.data_parallel(lcd_jax.encode)(module, variables, images)
   out[impl] = {"diff": float(np.abs(np.asarray(z4) - z1).max()),
                "shards": sorted(int(s.data.shape[0]) for s in z4.addressable_shards)}
-print(json.dumps(out))
+RESULTS["encode"] = out
 """
 
 
-def test_data_parallel_encode_on_4_devices_equals_1_device():
-  out = _run(DATA_PARALLEL_ENCODE)
+def test_data_parallel_encode_on_4_devices_equals_1_device(on_4_devices):
+  out = on_4_devices["encode"]
   for impl, r in out.items():
     assert r["shards"] == [2, 2, 2, 2], (impl, r)   # each device encoded its quarter
     assert r["diff"] < 1e-5, (impl, r)

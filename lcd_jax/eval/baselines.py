@@ -25,6 +25,7 @@ import dataclasses
 import hashlib
 import math
 import sys
+from functools import partial
 from typing import Callable
 
 import cv2
@@ -108,7 +109,10 @@ def _l1_kernel():
   import jax
   import jax.numpy as jnp
 
-  @jax.jit
+  # Compute-bound (~10^10 operations on Nordland): compiled optimised even where a session turns
+  # XLA's optimiser off for quick compiles, as the tests do (unoptimised it runs ~10x slower).
+  @partial(jax.jit, compiler_options={"xla_backend_optimization_level": 3,
+                                      "xla_llvm_disable_expensive_passes": False})
   def l1(a_CxP, bT_PxN):
     # Accumulate |a_p - b_p| one pixel at a time over a (C, N) tile: the inner
     # operation is a vectorised row over the database, and nothing C x N x P is
