@@ -29,7 +29,7 @@ def first_sequence_query(length: int) -> int:
 def workdir(tmp_path_factory):
   from lcd_jax.train.loop import train_and_evaluate
   wd = str(tmp_path_factory.mktemp("det") / "ae")
-  train_and_evaluate(tiny_ae_config(WORLD, num_steps=4), wd, progress=False)
+  train_and_evaluate(tiny_ae_config(WORLD), wd, progress=False)
   return wd
 
 

@@ -149,7 +149,7 @@ def test_cli_workdir_on_a_real_trained_model_recomputes(loop_spec, tmp_path):
   from lcd_jax.train.loop import train_and_evaluate
   from tests.conftest import tiny_ae_config
   wd = str(tmp_path / "ae")
-  train_and_evaluate(tiny_ae_config(loop_spec, num_steps=2), wd, progress=False)
+  train_and_evaluate(tiny_ae_config(loop_spec), wd, progress=False)
   out = tmp_path / "m.json"
   assert main(["eval", "--dataset", loop_spec, "--workdir", wd, "--json", str(out), "--timing-queries", "2"]) == 0
   row = json.loads(out.read_text())["rows"][0]

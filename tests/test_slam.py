@@ -170,7 +170,7 @@ SLAM_WORLD = "synthetic:frames=240,blocks=2,loops=1,speed=0.5,exclude=20"
 def test_lcd_slam_end_to_end_writes_files_whose_numbers_evo_reproduces(tmp_path, capsys):
   from lcd_jax.train.loop import train_and_evaluate
   wd = str(tmp_path / "ae")
-  train_and_evaluate(tiny_ae_config(SLAM_WORLD + ",size=32x64", num_steps=4), wd, progress=False)
+  train_and_evaluate(tiny_ae_config(SLAM_WORLD + ",size=32x64"), wd, progress=False)
   out = str(tmp_path / "slam")
   rc = main(["slam", "--workdir", wd, "--dataset", SLAM_WORLD, "--out", out, "--threshold", "-100",
              "--false-loops", "0.1", "--no-progress"])
