@@ -62,6 +62,9 @@ def get_config() -> ml_collections.ConfigDict:
   c.augment.shift = 2
   c.weight_decay = 0.05
   c.batch_size = 64
+  # The demo's too: 600 steps instead of 300 lifted the detector on dense world 4 from 0.804 / 0.232 /
+  # 0.716 to 0.826 / 0.206 / 0.735 and single images on SPED val 0.669 -> 0.702, for ~2.5 min more
+  # (experiments/2026-12-24_test_time_and_two_recipes.md).
   c.num_steps = 600
   c.checkpoint_every = 200
   return c

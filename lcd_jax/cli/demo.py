@@ -5,7 +5,8 @@ from __future__ import annotations
 
 def add_arguments(p):
   p.add_argument("--workdir", default="runs/demo", help="where the model, metrics and pictures go")
-  p.add_argument("--steps", type=int, default=300, help="Siamese training steps (~1.5 min at the default on 2 idle cores)")
+  p.add_argument("--steps", type=int, default=None,
+                 help="Siamese training steps (default: configs/general_siamese.py's num_steps, 600)")
   p.add_argument("--no-detector", action="store_true", help="skip the online detector row")
 
 
