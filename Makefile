@@ -11,7 +11,8 @@ install: $(STAMP)
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -r requirements.lock
+	# --no-compile: byte-compiling every installed module took 35 of the install's 60 s; Python compiles what it imports.
+	$(BIN)/python -m pip install --quiet --no-compile -r requirements.lock
 	$(BIN)/python -m pip install --quiet --no-deps --config-settings editable_mode=compat -e .
 	$(BIN)/python -m ipykernel install --user --name lcd_jax --display-name "lcd_jax (.venv)" >/dev/null
 	touch $(STAMP)
