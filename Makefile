@@ -11,8 +11,9 @@ install: $(STAMP)
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	# --no-compile: byte-compiling every installed module took 35 of the install's 60 s; Python compiles what it imports.
+	# pip byte-compiles on one core (35 of its 60 s); compileall on every core does the same in 23 s.
 	$(BIN)/python -m pip install --quiet --no-compile -r requirements.lock
+	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib >/dev/null
 	$(BIN)/python -m pip install --quiet --no-deps --config-settings editable_mode=compat -e .
 	$(BIN)/python -m ipykernel install --user --name lcd_jax --display-name "lcd_jax (.venv)" >/dev/null
 	touch $(STAMP)
