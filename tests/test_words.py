@@ -77,12 +77,18 @@ def test_a_bad_vocabulary_file_is_a_one_line_error(tmp_path):
 
 # ---------------------------------------------------------------- the word row
 
-def test_the_weight_grows_with_agreement_and_needs_sure_queries():
-  w = lambda hits, n: word_row.weight((hits, n), 1.0, 0.30, 0.45)
-  assert w(0, 0) == 0.0                                   # nothing earned yet
-  assert w(3, 3) == 0.0                                   # 3 / (3 + 10): the prior holds it back
-  assert w(90, 100) == 1.0 and w(20, 100) == 0.0
-  assert 0.0 < w(40, 100) < 1.0
+def test_the_weight_follows_agreement_from_a_prior_that_depends_on_the_traversals():
+  across = lambda hits, n: word_row.weight((hits, n), 1.0, 0.30, 0.45, in_sequence=False)
+  assert across(0, 0) == 0.0                              # across traversals the words must earn it
+  assert across(3, 3) == 0.0                              # 3 / (3 + 10): the prior holds it back
+  assert across(90, 100) == 1.0 and across(20, 100) == 0.0
+  assert 0.0 < across(40, 100) < 1.0
+  within = lambda hits, n: word_row.weight((hits, n), 1.0, 0.30, 0.45, in_sequence=True)
+  assert within(0, 0) == 1.0                              # one sequence: full weight until queries disagree
+  assert within(4, 6) == 1.0                              # (4 + 4.5) / 16 = 0.53
+  assert 0.0 < within(3, 8) < 1.0                         # (3 + 4.5) / 18 = 0.42
+  assert within(1, 12) == 0.0                             # (1 + 4.5) / 22 = 0.25
+  assert within(20, 100) == 0.0 and within(90, 100) == 1.0   # a long stream: its own agreement
 
 
 def test_fuse_counts_only_sure_queries_and_restandardises():
@@ -96,9 +102,14 @@ def test_fuse_counts_only_sure_queries_and_restandardises():
   db[:, 1] = 1.0
   db[100, :] = [0.9, 0.1, 0, 0, 0, 0, 0, 0]               # the words' best frame is 100
   kw = dict(max_weight=1.0, low=0.30, high=0.45, in_sequence=True)
-  # A flat model row (no sure peak): nothing counted, and at agreement 0 the row is the model's.
-  row, agreement = word_row.fuse(flat, wq, db, (0, 0), **kw)
+  # A flat model row (no sure peak): nothing counted; across traversals, at agreement 0, the row is the model's.
+  row, agreement = word_row.fuse(flat, wq, db, (0, 0), **{**kw, "in_sequence": False})
   assert agreement == (0, 0) and row is flat
+  # Within one sequence the prior gives the words their full weight before any sure query.
+  row, agreement = word_row.fuse(flat, wq, db, (0, 0), **kw)
+  assert agreement == (0, 0) and row[100] > flat[100] + 1.0
+  row, _ = word_row.fuse(flat, wq, db, (1, 12), **kw)     # ... until the sure queries disagree
+  assert row is flat
   # A clear model peak 2 frames from the words' best: an agreeing sure query.
   peaked = flat.copy()
   peaked[102] = 8.0

@@ -348,7 +348,7 @@ class LoopDetector:
       return 0.0
     p, s = self.params, self.state
     return word_row.weight(s.agreement if in_sequence else s.query_agreement, p.words_weight,
-                           p.words_agree_low, p.words_agree_high)
+                           p.words_agree_low, p.words_agree_high, in_sequence=in_sequence)
 
   def word_vector(self, image) -> np.ndarray | None:
     """The word vector of a prepared frame (None: no word row, no frame, or too small for ORB); the

@@ -8,8 +8,13 @@ noise. Which case a stream is needs no labels: among the queries whose model row
 frames, sqrt(2 ln N)), count how often the words' best frame lies within `AGREE_FRAMES` of the
 model's (the same frame across traversals). With `hits` of `n` such queries so far,
 
-    a = hits / (n + PRIOR_QUERIES)         (a short stream has not earned the words yet)
+    a = (hits + PRIOR_QUERIES * a0) / (n + PRIOR_QUERIES)
     lambda = words_weight * clip((a - words_agree_low) / (words_agree_high - words_agree_low), 0, 1)
+
+The prior's agreement a0 is `words_agree_high` within one sequence, which is mostly one condition,
+so a short stream (the 100-frame stand-ins for indoor loops have 6-14 sure queries) starts with the words
+at full weight until its queries say otherwise; it is 0 across traversals (another season, day and
+night), where the words must earn their weight.
     row = standardise(model_z + lambda * words_z)
 
 The fused row is standardised again, so the calibrated threshold keeps its meaning whatever
@@ -26,13 +31,14 @@ from lcd_jax.eval import sequence
 
 PEAK_MARGIN = 1.0     # z-units above sqrt(2 ln N): a query the model is sure of
 AGREE_FRAMES = 3      # in-sequence: frames between the two best matches that still agree
-PRIOR_QUERIES = 10    # sure queries of prior weight at agreement 0
+PRIOR_QUERIES = 10    # sure queries of prior weight (at full agreement in-sequence, at 0 across traversals)
 
 
-def weight(agreement: tuple[int, int], max_weight: float, low: float, high: float) -> float:
+def weight(agreement: tuple[int, int], max_weight: float, low: float, high: float, *, in_sequence: bool) -> float:
   """lambda for the next query, from (hits, sure queries) so far."""
   hits, n = agreement
-  a = hits / (n + PRIOR_QUERIES)
+  prior = high if in_sequence else 0.0
+  a = (hits + PRIOR_QUERIES * prior) / (n + PRIOR_QUERIES)
   return max_weight * min(1.0, max(0.0, (a - low) / (high - low)))
 
 
@@ -42,7 +48,7 @@ def fuse(model_z: np.ndarray, words_q: np.ndarray, words_db: np.ndarray, agreeme
 
   model_z: the query's standardised model row (finite, not empty); words_q (K,), words_db (N, K):
   word vectors. The word row is scored only when it counts or the query is sure (3 ms at 10k frames)."""
-  lam = weight(agreement, max_weight, low, high)
+  lam = weight(agreement, max_weight, low, high, in_sequence=in_sequence)
   j_model = int(np.argmax(model_z))
   sure = model_z[j_model] - sequence.expected_best(model_z) >= PEAK_MARGIN
   if lam <= 0.0 and not sure:
