@@ -8,12 +8,12 @@ STAMP := $(VENV)/.installed
 
 install: $(STAMP)
 
+# pip byte-compiles on one core (35 of its 60 s), so it skips that and compileall does it on every core (23 s).
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	# pip byte-compiles on one core (35 of its 60 s); compileall on every core does the same in 23 s.
 	$(BIN)/python -m pip install --quiet --no-compile -r requirements.lock
-	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib >/dev/null
+	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib
 	$(BIN)/python -m pip install --quiet --no-deps --config-settings editable_mode=compat -e .
 	$(BIN)/python -m ipykernel install --user --name lcd_jax --display-name "lcd_jax (.venv)" >/dev/null
 	touch $(STAMP)

@@ -30,7 +30,7 @@ Fields (all similarities are cosines of L2-normalised features, in [-1, 1]):
   geometric.*     ORB + RANSAC verification (enabled, required, n_features, ratio, ...)
   shift_steps     mode sequence: each query also matched slid sideways by up to this many steps
                   of shift_fraction of the width, less shift_penalty x its row's spread a step (0 = off)
-  words_weight    mode sequence: the ORB-word row's weight once the words have earned it (0 = off)
+  words_weight    mode sequence: the ORB-word row's largest weight, given as the words agree with the model (0 = off)
   words_agree_low, words_agree_high
                   the agreement of words and model at which the word row starts to count, and counts fully
 """

@@ -14,7 +14,7 @@ The word row's vocabulary (word_row.py) is learnt on the same training frames th
 features, from the verification's ORB descriptors, and stored beside it in
 `<workdir>/word_vocabulary.npz`. The threshold is fitted without the word row: where the words
 count, a fused row's false peaks are lower than the model's alone (the model's row is heavier-tailed),
-so the threshold is conservative there and exact where the words are silent (seasons, day and night).
+so the threshold is conservative there and exact where the words are silent (across seasons, day and night).
 """
 
 from __future__ import annotations

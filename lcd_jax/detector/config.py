@@ -26,8 +26,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.verify_top_k = 5
   c.verify_weight = geometry.VERIFY_WEIGHT   # z-units that a full inlier score adds
   c.threshold = 2.5            # z-units; `lcd detect` uses the model's calibrated one (detector_calibration.json)
-  c.words_weight = 1.0         # mode = sequence: the ORB word row's weight, where the words agree with the model on
-                               # this stream's clear queries (one condition, e.g. indoors); 0 = off (detector/word_row.py)
+  c.words_weight = 1.0         # mode = sequence: the ORB word row's largest weight, reached as the words agree with
+                               # the model on this stream's clear queries (one condition, e.g. indoors); 0 = off (word_row.py)
   c.words_agree_low = 0.30     # agreement at which the word row starts to count (seasons and light: 0.14-0.49)
   c.words_agree_high = 0.45    # ... and at which it counts fully (one condition: 0.50-0.65; experiments/)
   c.shift_steps = 2            # mode = sequence: each query is also matched slid sideways by up to this many

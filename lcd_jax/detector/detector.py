@@ -2,8 +2,8 @@
 
 Default (`mode = "sequence"`), per frame: mask dynamic objects, encode, compare the
 descriptor with every frame older than the exclusion window (Data(L)), standardise that
-row (fused with the frame's ORB-word row where the words have agreed with the model on this
-stream: one condition, e.g. indoors; word_row.py), score every candidate by the best straight
+row (fused with the frame's ORB-word row, weighted by how often the words agree with the model
+on this stream: one condition, e.g. indoors; word_row.py), score every candidate by the best straight
 trajectory through the last `sequence` queries' rows (`eval/sequence.py`, the same numbers as
 `lcd eval --seq`; by default the length follows how fast the stream's last 100 frames change), verify the top `verify_top_k` candidates
 with ORB + RANSAC and add `verify_weight` x their inlier score (`geometry.py`); the best is a

@@ -10,12 +10,12 @@ model's (the same frame across traversals). With `hits` of `n` such queries so f
 
     a = (hits + PRIOR_QUERIES * a0) / (n + PRIOR_QUERIES)
     lambda = words_weight * clip((a - words_agree_low) / (words_agree_high - words_agree_low), 0, 1)
+    row = standardise(model_z + lambda * words_z)
 
 The prior's agreement a0 is `words_agree_high` within one sequence, which is mostly one condition,
-so a short stream (the 100-frame stand-ins for indoor loops have 6-14 sure queries) starts with the words
-at full weight until its queries say otherwise; it is 0 across traversals (another season, day and
-night), where the words must earn their weight.
-    row = standardise(model_z + lambda * words_z)
+so a short stream (the 100-frame stand-ins for indoor loops have 5-14 sure queries) starts with the
+words at full weight until its sure queries disagree; it is 0 across traversals (another season,
+day and night), where the words must earn their weight.
 
 The fused row is standardised again, so the calibrated threshold keeps its meaning whatever
 lambda is. The words are those of the frame's verification ORB features (geometry.py), which
@@ -31,7 +31,7 @@ from lcd_jax.eval import sequence
 
 PEAK_MARGIN = 1.0     # z-units above sqrt(2 ln N): a query the model is sure of
 AGREE_FRAMES = 3      # in-sequence: frames between the two best matches that still agree
-PRIOR_QUERIES = 10    # sure queries of prior weight (at full agreement in-sequence, at 0 across traversals)
+PRIOR_QUERIES = 10    # sure queries of prior, at words_agree_high in one sequence (mostly one condition), at 0 across traversals
 
 
 def weight(agreement: tuple[int, int], max_weight: float, low: float, high: float, *, in_sequence: bool) -> float:
