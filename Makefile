@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 
 install: $(STAMP)
 
-# pip byte-compiles on one core (35 of its 60 s), so it skips that and compileall does it on every core (23 s).
+# pip would byte-compile on one core (35 of its 60 s); compileall does the same on every core (23 s).
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip

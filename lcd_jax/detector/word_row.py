@@ -31,7 +31,7 @@ from lcd_jax.eval import sequence
 
 PEAK_MARGIN = 1.0     # z-units above sqrt(2 ln N): a query the model is sure of
 AGREE_FRAMES = 3      # in-sequence: frames between the two best matches that still agree
-PRIOR_QUERIES = 10    # sure queries of prior, at words_agree_high in one sequence (mostly one condition), at 0 across traversals
+PRIOR_QUERIES = 10    # sure queries of prior: at words_agree_high in one sequence, at 0 across traversals
 
 
 def weight(agreement: tuple[int, int], max_weight: float, low: float, high: float, *, in_sequence: bool) -> float:
