@@ -92,7 +92,8 @@ def detector_row(model, model_dir: str, dataset):
   -> (its eval row, the PR curve of its ranking, its `SequenceResult`)."""
   config = default_config()
   config.exclude = int(dataset.exclude) if dataset.exclude > 0 else int(config.exclude)
-  det, _ = make_detector(model, config, workdir=model_dir, image_size=dataset.image_size)
+  det, _ = make_detector(model, config, workdir=model_dir, image_size=dataset.image_size,
+                         in_sequence=dataset.queries is None)
   result = process_sequence(det, dataset.frames, dataset.queries, online=True)
   m = evaluate_result(result, dataset, exclude=int(det.config.exclude), curve=True)
   return metrics_row(m, det), m["ranking"], result

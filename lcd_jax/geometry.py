@@ -2,10 +2,12 @@
 
 Two views of one place share many features that agree on one epipolar geometry; two
 look-alike places rarely do. Used by the detector (each reported loop) and by
-`lcd eval --verify K` (the top-K candidates of every query re-ranked by their inliers).
+`lcd eval --verify K` (the top-K candidates of every query re-ranked by their inliers and by
+the local block check of local_match.py).
 
 Frames smaller than `min_source_height` carry too little detail for ORB (Nordland's
-64 x 32): `usable(shape)` says so and callers skip verification with that reason.
+64 x 32): `usable(shape)` says so and callers skip the ORB check with that reason (the local
+check still runs).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 
 from tqdm import tqdm
 
+from lcd_jax import local_match
 from lcd_jax.errors import require
 
 
@@ -125,14 +128,24 @@ class FeatureCache:
 
 
 class Verifier:
-  """Checks (query i, database frame j) pairs, each once: the ORB features of both frame arrays and
-  the inliers of every pair checked, kept so that several rankings of one dataset share them."""
+  """Checks (query i, database frame j) pairs, each once: the ORB features and HOG blocks
+  (local_match.py) of both frame arrays, the inliers and local scores of every pair checked, kept so
+  that several rankings of one dataset share them."""
 
   def __init__(self, query_frames: np.ndarray, db_frames: np.ndarray, params: GeometricParams = GeometricParams()):
     self.params = params
     self.queries = FeatureCache(query_frames, params)
     self.db = self.queries if query_frames is db_frames else FeatureCache(db_frames, params)
+    self.query_blocks = local_match.BlockCache(query_frames)
+    self.db_blocks = self.query_blocks if query_frames is db_frames else local_match.BlockCache(db_frames)
     self._inliers: dict[tuple[int, int], int] = {}
+    self._local: dict[tuple[int, int], float] = {}
+
+  def local(self, i: int, j: int) -> float:
+    key = (int(i), int(j))
+    if key not in self._local:
+      self._local[key] = local_match.score(self.query_blocks[key[0]], self.db_blocks[key[1]])
+    return self._local[key]
 
   def inliers(self, i: int, j: int) -> int:
     key = (int(i), int(j))
@@ -153,13 +166,13 @@ def inlier_score(inliers: int, params: GeometricParams = GeometricParams()) -> f
 
 
 def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *, k: int = 5,
-           weight: float = VERIFY_WEIGHT, params: GeometricParams = GeometricParams(), progress: bool = False,
+           weight: float = VERIFY_WEIGHT, local_weight: float = local_match.LOCAL_WEIGHT, params: GeometricParams = GeometricParams(), progress: bool = False,
            workers: int | None = None, verifier: Verifier | None = None):
   """Each query's top-k candidates of S (-inf = not allowed) re-scored by geometry.
 
-  score = S[q, j] + weight * inlier_score(inliers(q, j)); the best of the k is the
-  query's candidate. S should be on a per-query standardised scale (`eval.sequence`),
-  so that `weight` means the same for every descriptor. OpenCV releases the GIL, so the
+  score = S[q, j] + weight * inlier_score(inliers(q, j)) + local_weight * local_match.score(q, j);
+  the best of the k is the query's candidate. S should be on a per-query standardised scale (`eval.sequence`),
+  so that the weights mean the same for every descriptor. OpenCV releases the GIL, so the
   queries are checked on `workers` threads (default: one per core). verifier: the features and
   checked pairs of another ranking of the same frames, and its params (None: a new one).
   Returns (candidates_M with -1 for none, scores_M, inliers_M of the chosen candidate).
@@ -182,6 +195,8 @@ def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *
         continue
       n_in = verifier.inliers(i, j)
       fused = float(s) + weight * inlier_score(n_in, verifier.params)
+      if local_weight:
+        fused += local_weight * verifier.local(i, j)
       if fused > best[1]:
         best = (int(j), fused, n_in)
     return best
@@ -189,9 +204,11 @@ def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *
   needed = np.unique(top[np.isfinite(top_s)])
   with ThreadPoolExecutor(workers) as pool:
     # Every frame's features first, each by one thread (then the checks only read the feature caches).
-    list(pool.map(lambda j: verifier.db[j], needed))
-    if verifier.queries is not verifier.db:
-      list(pool.map(lambda i: verifier.queries[i], range(m)))
+    caches = [(verifier.db, verifier.queries)] + ([(verifier.db_blocks, verifier.query_blocks)] if local_weight else [])
+    for db, queries in caches:
+      list(pool.map(lambda j: db[j], needed))
+      if queries is not db:
+        list(pool.map(lambda i: queries[i], range(m)))
     results = list(tqdm(pool.map(one, range(m)), total=m, desc="verify", unit="query", disable=not progress,
                         dynamic_ncols=True))
   candidates = np.array([r[0] for r in results], np.int64).reshape(m)

@@ -247,6 +247,12 @@ def test_frames_too_small_to_verify_get_the_calibration_frames_scored_unverified
   assert calibration.threshold_for(str(tmp_path), model, config, (96, 336), progress=False)[0] == 3.5
   t, source = calibration.threshold_for(str(tmp_path), model, config, (32, 64), progress=False)
   assert t == 1.75 and "scored without verification" in source
+  # Across traversals the local block check is off, so their threshold is a fit without it.
+  weights = []
+  monkeypatch.setattr(calibration, "fit_threshold", lambda model, cfg, **kw: weights.append(cfg.local_weight)
+                      or fake_fit(model, cfg))
+  assert calibration.threshold_for(str(tmp_path), model, config, (96, 336), in_sequence=False, progress=False)[0] == 3.5
+  assert weights == [0.0] and config.local_weight > 0
   # A damaged file is fitted again over, with a one-line note, not a traceback.
   (tmp_path / calibration.FILE).write_text("{")
   assert calibration.threshold_for(str(tmp_path), model, config, (96, 336), progress=False)[0] == 3.5

@@ -534,7 +534,7 @@ def test_detector_metrics_rank_every_query_and_report_the_operating_point(encode
   from lcd_jax.detector.evaluate import evaluate_result, metrics_row, process_sequence
   from lcd_jax.eval import protocol, runner
   det = LoopDetector({"mode": "sequence", "center": "none", "exclude": 20, "sequence": 5, "verify_top_k": 3,
-                      "threshold": 2.0, "size_correction": False, "shift_steps": 0}, encoder)
+                      "threshold": 2.5, "size_correction": False, "shift_steps": 0}, encoder)
   result = process_sequence(det, seq_world.frames, progress=False)
   m = evaluate_result(result, seq_world, exclude=20, curve=True)
   low, _ = encoder.many(seq_world.frames)
@@ -549,7 +549,7 @@ def test_detector_metrics_rank_every_query_and_report_the_operating_point(encode
   assert m["recall"] == pytest.approx(tp.sum() / gt.any(1).sum()) == pytest.approx(m["reported_r_at_1"])
   assert m["reported_ap"] <= m["recall"] + 1e-9 < m["r_at_1"]     # the reported curve stops at the threshold
   row = metrics_row(m, det)
-  assert row["method"] == "detector" and row["threshold"] == 2.0 and row["n_declared"] == int(declared.sum())
+  assert row["method"] == "detector" and row["threshold"] == 2.5 and row["n_declared"] == int(declared.sum())
   assert m["ranking"]["ap"] == m["ap"] and len(m["ranking"]["recall"]) > 1
 
 

@@ -147,11 +147,11 @@ def test_one_orb_cache_serves_several_lines_of_states(encoder):
   det = LoopDetector(dict(ROUTE_CFG, exclude=3, center="none", threshold=-100.0), encoder)
   params = det.params
   state = S.empty(params, *encoder.dims)
-  shared = S.OrbCache(params.geometry)
+  shared = S.FrameFeatures(params.geometry)
   for i in range(6):
-    state, _ = S.add(params, state, *encoder.one(images[i]), t=i, image=images[i], orb=shared)
-  branch_b, _ = S.add(params, state, *encoder.one(images[6]), t=6, image=images[6], orb=shared)
-  branch_a, _ = S.add(params, state, *encoder.one(other), t=6, image=other, orb=shared)   # the last one kept
+    state, _ = S.add(params, state, *encoder.one(images[i]), t=i, image=images[i], frame_features=shared)
+  branch_b, _ = S.add(params, state, *encoder.one(images[6]), t=6, image=images[6], frame_features=shared)
+  branch_a, _ = S.add(params, state, *encoder.one(other), t=6, image=other, frame_features=shared)   # the last one kept
   for branch, image in ((branch_b, images[6]), (branch_a, other)):
     want = geometry.orb_features(image, params.geometry)
     np.testing.assert_array_equal(shared.of_frame(branch, 6).descriptors, want.descriptors)

@@ -5,7 +5,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from lcd_jax import geometry
+from lcd_jax import geometry, local_match
 from lcd_jax.errors import LcdError
 from lcd_jax.geometry import (FeatureCache, GeometricParams, inlier_score, orb_features, rerank, usable,
                               verify_features, verify_pair)
@@ -89,14 +89,18 @@ def _rerank_case():
 
 
 def test_rerank_promotes_the_geometrically_consistent_candidate():
-  """With k=2 the second-ranked but consistent candidate wins; with k=1 or weight 0 S's top stays."""
+  """With k=2 the second-ranked but consistent candidate wins; with k=1 or both weights 0 S's top stays."""
   S, queries, db = _rerank_case()
-  cand, score, inl = rerank(S, queries, db, k=2, weight=2.0)
+  cand, score, inl = rerank(S, queries, db, k=2, weight=2.0, local_weight=0.0)
   assert cand[0] == 1 and inl[0] >= 100
   assert score[0] == pytest.approx(0.9 + 2.0 * inlier_score(int(inl[0])), rel=1e-6)
   assert cand[1] == -1 and score[1] == -np.inf and inl[1] == 0   # nothing allowed: no candidate
   assert rerank(S, queries, db, k=1)[0][0] == 0
-  assert rerank(S, queries, db, k=2, weight=0.0)[0][0] == 0
+  assert rerank(S, queries, db, k=2, weight=0.0, local_weight=0.0)[0][0] == 0
+  # The local block check alone promotes it too.
+  cand, score, inl = rerank(S, queries, db, k=2, weight=0.0, local_weight=3.0)
+  local, unrelated = (local_match.score(local_match.blocks_of(queries[0]), local_match.blocks_of(d)) for d in db[1::-1])
+  assert cand[0] == 1 and local > 3 * unrelated and score[0] == pytest.approx(0.9 + 3.0 * local, rel=1e-6)
   assert rerank(S, queries, db, k=50)[0][0] == 1                # k larger than the database: all of it
   with pytest.raises(LcdError, match="at least one candidate"):
     rerank(S, queries, db, k=0)

@@ -205,6 +205,15 @@ def test_roc_auc_ties_count_half():
     P.roc_auc([0.1, 0.2], [True, True])
 
 
+def test_average_ranks_equal_scipys_rankdata_with_ties():
+  import scipy.stats
+  rng = np.random.default_rng(0)
+  for _ in range(50):
+    x = rng.integers(0, rng.integers(1, 20), rng.integers(1, 40)).astype(np.float64)
+    np.testing.assert_array_equal(P.average_ranks(x), scipy.stats.rankdata(x, method="average"))
+  np.testing.assert_array_equal(P.average_ranks(np.array([3.0, 1.0, 3.0, 2.0])), [3.5, 1.0, 3.5, 2.0])
+
+
 def test_choose_threshold_maximises_accuracy():
   scores = np.array([0.1, 0.2, 0.35, 0.4, 0.7, 0.8])
   labels = np.array([0, 0, 0, 1, 1, 1], bool)

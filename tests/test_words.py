@@ -217,7 +217,7 @@ def test_a_refilled_buffer_gets_its_own_orb_features_and_bad_word_input_is_refus
   buf[:] = frames[50]
   np.testing.assert_allclose(det.word_vector(buf), words.vectors(vocab, [geometry.orb_features(frames[50]).descriptors])[0])
   assert not np.allclose(first, det.word_vector(buf))
-  cache = S.OrbCache(geometry.GeometricParams())
+  cache = S.FrameFeatures(geometry.GeometricParams())
   a = cache.of_image(buf)
   buf[:] = frames[80]
   b = cache.of_image(buf)

@@ -173,8 +173,8 @@ def run(args) -> int:
     given = args.threshold if args.threshold is not None else (
         float(config.threshold) if any(o.startswith("--config.threshold") for o in args.overrides or []) else None)
     det, threshold_source = make_detector(model, config, workdir=args.workdir, threshold=given,
-                                          image_size=dataset.image_size, centre_frames=args.calibrate,
-                                          progress=progress)
+                                          image_size=dataset.image_size, in_sequence=dataset.queries is None,
+                                          centre_frames=args.calibrate, progress=progress)
 
   metrics = None
   if args.load_map:

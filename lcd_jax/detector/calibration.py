@@ -44,8 +44,8 @@ MAX_FITS = 8         # settings kept in one calibration file
 MAX_QUERIES = 1500    # per dataset part: enough for a 0.5% quantile, a few seconds each
 MAX_PARTS = 3         # of each kind (verified or not, in-sequence or across traversals): the first ones
 SCORING = 3          # raised when the thresholds change under the same settings (2: traversal centring, 3: MAX_PARTS)
-KEYS = ("mode", "sequence", "verify_top_k", "verify_weight", "size_correction", "shift_steps", "shift_fraction",
-        "shift_penalty", "center", "mask", "fill")
+KEYS = ("mode", "sequence", "verify_top_k", "verify_weight", "local_weight", "size_correction", "shift_steps",
+        "shift_fraction", "shift_penalty", "center", "mask", "fill")
 
 
 def _settings(config) -> dict:
@@ -152,12 +152,16 @@ def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool =
           "n_false": {k: int(len(v)) for k, v in pools.items()}, "data": names, "settings": _settings(config)}
 
 
-def threshold_for(workdir: str, model, config, image_size, *, progress: bool = True,
+def threshold_for(workdir: str, model, config, image_size, *, in_sequence: bool = True, progress: bool = True,
                   encoder: FeatureEncoder | None = None) -> tuple[float, str]:
   """(threshold for frames of `image_size`, where it came from): `<workdir>/detector_calibration.json`
   when it holds for `config`'s settings, else fitted now and written there (atomically). Frames too
-  small to verify, where the calibration data has none: its frames scored without verification."""
+  small to verify, where the calibration data has none: its frames scored without verification.
+  Across traversals (in_sequence=False) the local block check is off, so the fit is without it too."""
   path = os.path.join(workdir, FILE)
+  if not in_sequence and float(config.local_weight) > 0:
+    config = config.copy_and_resolve_references()
+    config.local_weight = 0.0
   saved = _fit_for(path, model, config, progress, encoder)
   kind = _kind(config, image_size)
   if kind == "unverified" and kind not in saved["thresholds"]:
@@ -198,10 +202,11 @@ def _fit_for(path: str, model, config, progress: bool, encoder) -> dict:
 
 
 def make_detector(model, config, *, workdir: str | None = None, threshold: float | None = None,
-                  image_size=None, centre_frames: str = "train", progress: bool = True) -> tuple[LoopDetector, str]:
+                  image_size=None, in_sequence: bool = True, centre_frames: str = "train",
+                  progress: bool = True) -> tuple[LoopDetector, str]:
   """A detector for `model`, centred on `centre_frames` (train / none / a spec) and, in mode
-  sequence, with `threshold` or the model's calibrated one for frames of `image_size` (H, W).
-  Returns (detector, threshold source)."""
+  sequence, with `threshold` or the model's calibrated one for frames of `image_size` (H, W) of an
+  in-sequence stream or not. Returns (detector, threshold source)."""
   config = config.copy_and_resolve_references()
   source = "config"
   encoder = FeatureEncoder(model)   # compiled once, for the calibration and the detector
@@ -213,8 +218,8 @@ def make_detector(model, config, *, workdir: str | None = None, threshold: float
     elif workdir is not None:
       require(image_size is not None, "make_detector: pass image_size=(H, W) of the frames to pick the threshold")
       try:
-        config.threshold, source = threshold_for(workdir, model, config, image_size, progress=progress,
-                                                 encoder=encoder)
+        config.threshold, source = threshold_for(workdir, model, config, image_size, in_sequence=in_sequence,
+                                                 progress=progress, encoder=encoder)
       except LcdError as e:   # no held-out data with loops: the config's threshold, and why
         source = f"config ({e})"
         print(f"detector: threshold {float(config.threshold)} from the config: {e}", file=sys.stderr)

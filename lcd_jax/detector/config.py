@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import ml_collections
 
-from lcd_jax import geometry
+from lcd_jax import geometry, local_match
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -18,13 +18,15 @@ def default_config() -> ml_collections.ConfigDict:
   c.mode = "sequence"          # sequence: Data(L) over every allowed frame, sequence-matched and geometrically
                                # verified | two_tier (seed 001): Data(H) ranges, then Data(L) | single: Data(L) argmax
   # mode = sequence: score = the mean standardised similarity along the best trajectory of the last
-  # `sequence` (or the automatic number of) queries (eval/sequence.py), + verify_weight x inliers / (inliers + min_inliers) for the
-  # best of its top `verify_top_k` candidates (geometry.py); a loop when score >= threshold.
+  # `sequence` (or the automatic number of) queries (eval/sequence.py), + verify_weight x inliers / (inliers + min_inliers)
+  # + local_weight x the local block score for the best of its top `verify_top_k` candidates (geometry.py,
+  # local_match.py); a loop when score >= threshold.
   c.sequence = 0              # queries; 0 = auto: in-sequence 15, 8 or 5 as neighbouring frames change slowly or
                                # fast (detector/auto_length.py: 15 suits video rates, 5 frames 8x further apart; worlds
                                # 4 and 6, experiments/), across traversals 15 (best on Nordland val)
   c.verify_top_k = 5
   c.verify_weight = geometry.VERIFY_WEIGHT   # z-units that a full inlier score adds
+  c.local_weight = local_match.LOCAL_WEIGHT  # z-units that a full local block score adds, in-sequence, beside ORB (0 = off)
   c.threshold = 2.5            # z-units; `lcd detect` uses the model's calibrated one (detector_calibration.json)
   c.words_weight = 1.0         # mode = sequence: the ORB word row's largest weight, reached as the words agree with
                                # the model on this stream's clear queries (one condition, e.g. indoors); 0 = off (word_row.py)

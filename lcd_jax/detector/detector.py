@@ -6,7 +6,8 @@ row (fused with the frame's ORB-word row, weighted by how often the words agree 
 on this stream: one condition, e.g. indoors; word_row.py), score every candidate by the best straight
 trajectory through the last `sequence` queries' rows (`eval/sequence.py`, the same numbers as
 `lcd eval --seq`; by default the length follows how fast the stream's last 100 frames change), verify the top `verify_top_k` candidates
-with ORB + RANSAC and add `verify_weight` x their inlier score (`geometry.py`); the best is a
+with ORB + RANSAC and add `verify_weight` x their inlier score (`geometry.py`) and, within one
+sequence, `local_weight` x their local block score (`local_match.py`); the best is a
 loop when its score reaches `threshold`. Scores are in standard deviations of the query's own
 row, so one threshold suits every model and length; `lcd detect` takes the one calibrated on the
 model's held-out training data.
@@ -92,6 +93,7 @@ def _check_config(c) -> None:
   require(c.mode in MODES, f"detector mode {c.mode!r}: use one of {', '.join(MODES)}")
   require(int(c.sequence) >= 0, f"detector sequence={c.sequence}: a trajectory has at least 1 query (0 = auto)")
   require(int(c.verify_top_k) >= 1, f"detector verify_top_k={c.verify_top_k}: verify at least 1 candidate")
+  require(float(c.local_weight) >= 0, f"detector local_weight={c.local_weight}: use a weight >= 0 (0 = off)")
   for name in ("alpha", "beta", "gamma"):
     v = float(c[name])
     require(-1.0 <= v <= 1.0, f"detector {name}={v}: similarities are cosines, use a value in [-1, 1]")
@@ -162,7 +164,7 @@ class LoopDetector:
     storage = {"dtype": self.params.high_dtype} if self.config.index == "exact" else {}
     self._high_index = make_index(self.config.index, state.high.buffer.shape[1], **storage)   # id = key-frame number
     self._low_index = make_index(self.config.index, d_low) if self.params.mode == "single" else None
-    self._orb = det_state.OrbCache(self.params.geometry)
+    self._frame_features = det_state.FrameFeatures(self.params.geometry)
     self._mu_dev = None
     self._deferred = None   # the last add()'s frame, stored by _flush()
     self._sync()
@@ -355,7 +357,7 @@ class LoopDetector:
     frame's own verification, if its query checks a candidate, reuses its ORB features."""
     if self.vocabulary is None or image is None or not geometry.usable(np.shape(image), self.params.geometry)[0]:
       return None
-    return words.vectors(self.vocabulary, [self._orb.of_image(image).descriptors])[0]
+    return words.vectors(self.vocabulary, [self._frame_features.of_image(image).descriptors])[0]
 
   def _add(self, low, high, t, image, started, defer: bool = False, shifted_low=None, words=None) -> Lookup:
     n = len(self)
@@ -392,8 +394,8 @@ class LoopDetector:
       first_stage = started() if started is not None else self._search_first_stage(low, high, max_frame,
                                                                                     in_sequence)
     state, found = det_state.query(p, self._state, low, high, max_frame=max_frame, query_t=query_t, image=image,
-                                   in_sequence=in_sequence, first_stage=first_stage, orb=self._orb,
-                                   shifted_low=shifted_low, words=words)
+                                   in_sequence=in_sequence, first_stage=first_stage,
+                                   frame_features=self._frame_features, shifted_low=shifted_low, words=words)
     if found.verify_skipped is not None:
       self.geometry_skipped = found.verify_skipped
     self._update(state)
@@ -455,6 +457,8 @@ class LoopDetector:
     config = ml_collections.ConfigDict(header["config"])
     if "shift_steps" not in config:   # a map saved before shift search: its threshold was fitted without it
       config.shift_steps = 0
+    if "local_weight" not in config:   # a map saved before the local block check: the same
+      config.local_weight = 0.0
     if config_overrides:
       config = apply_overrides(config, config_overrides)
     encoder = model if isinstance(model, FeatureEncoder) else FeatureEncoder(model)

@@ -29,7 +29,7 @@ import functools
 
 import numpy as np
 
-from lcd_jax import geometry
+from lcd_jax import geometry, local_match
 from lcd_jax.errors import require
 from lcd_jax.detector import auto_length, word_row
 from lcd_jax.eval import sequence, shifts
@@ -105,6 +105,7 @@ class DetectorParams:
   sequence: int                        # queries per trajectory; 0 = chosen from the stream (auto_length.auto_length)
   verify_top_k: int
   verify_weight: float
+  local_weight: float                  # mode = sequence: what a full local block check adds (local_match.py; 0 = off)
   words_weight: float                  # mode = sequence: the word row's largest weight (word_row.py; 0 = off)
   words_agree_low: float               # ... its agreement at which the words start to count
   words_agree_high: float              # ... and at which they count fully
@@ -338,32 +339,34 @@ def _insert_centred(params, state, low, high, t: int, image, keyframe, words=Non
 
 # ----------------------------------------------------------------------------- lookup
 
-class OrbCache:
-  """ORB features of frames, computed on first use: a memo keyed by frame index and checked against
-  the frame itself, so one cache may serve several lines of states without changing a result."""
+class FrameFeatures:
+  """ORB features and HOG blocks (local_match.py) of frames, computed on first use: memos keyed by
+  frame index and checked against the frame itself, so one cache may serve several lines of states
+  without changing a result."""
 
   def __init__(self, params: geometry.GeometricParams):
     self.params = params
-    self._features: dict[int, tuple[np.ndarray, geometry.Features]] = {}
-    self._last: tuple | None = None   # (a copy of the image, its features): a frame's words, then its verification
+    self._kinds = {"orb": lambda image: geometry.orb_features(image, self.params), "blocks": local_match.blocks_of}
+    self._frames: dict[str, dict[int, tuple]] = {kind: {} for kind in self._kinds}
+    self._last: dict[str, tuple] = {}   # per kind (a copy of the image, its features): a frame's words, then its check
 
-  def of_frame(self, state: DetectorState, j: int) -> geometry.Features:
+  def of_frame(self, state: DetectorState, j: int, kind: str = "orb"):
     image = state.images.view[j]
-    kept = self._features.get(j)
+    kept = self._frames[kind].get(j)
     if kept is None or kept[0] is not image:
-      kept = self._features[j] = (image, geometry.orb_features(image, self.params))
+      kept = self._frames[kind][j] = (image, self._kinds[kind](image))
     return kept[1]
 
-  def of_image(self, image, keep_as: int | None = None) -> geometry.Features:
+  def of_image(self, image, keep_as: int | None = None, kind: str = "orb"):
     image = np.asarray(image)
-    last = self._last
+    last = self._last.get(kind)
     if last is not None and last[0].shape == image.shape and np.array_equal(last[0], image):   # by content: a
       f = last[1]                                                                              # reused buffer is new
     else:
-      f = geometry.orb_features(image, self.params)
-      self._last = (np.array(image, copy=True), f)
+      f = self._kinds[kind](image)
+      self._last[kind] = (np.array(image, copy=True), f)
     if keep_as is not None:   # this frame's index once stored: found again if the same array is stored there
-      self._features[keep_as] = (image, f)
+      self._frames[kind][keep_as] = (image, f)
     return f
 
 
@@ -385,13 +388,13 @@ def keyframes_by(state: DetectorState, max_frame: int) -> int:
 
 
 def query(params: DetectorParams, state: DetectorState, low, high, *, max_frame: int, query_t: int, image=None,
-          in_sequence: bool = True, first_stage=None, orb: OrbCache | None = None,
+          in_sequence: bool = True, first_stage=None, frame_features: FrameFeatures | None = None,
           shifted_low=None, words=None) -> tuple[DetectorState, Lookup]:
   """Looks a frame (raw features) up among the frames with index <= max_frame, without storing it.
 
   first_stage: the first search's (scores (1, k), ids (1, k)), already run by the caller's index
-  (Data(H) in two_tier mode, Data(L) in single); None = searched here. orb: ORB features of stored
-  frames (made here when None). shifted_low: (K, D) raw descriptors of the frame slid sideways, in
+  (Data(H) in two_tier mode, Data(L) in single); None = searched here. frame_features: ORB features
+  and HOG blocks of stored frames (made here when None). shifted_low: (K, D) raw descriptors of the frame slid sideways, in
   the order of `params.shift.offsets` (mode = sequence; None = no shift search). words: the frame's
   word vector (mode = sequence; None = no word row)."""
   q = state.n_queries
@@ -403,7 +406,7 @@ def query(params: DetectorParams, state: DetectorState, low, high, *, max_frame:
   mu = None if in_sequence else query_mean(params, state)
   if params.mode == "sequence":
     return _sequence_query(params, state, low, high, max_frame=max_frame, query_t=query_t, image=image,
-                           in_sequence=in_sequence, orb=orb or OrbCache(params.geometry), shifted_low=shifted_low,
+                           in_sequence=in_sequence, frame_features=frame_features or FrameFeatures(params.geometry), shifted_low=shifted_low,
                            words=words, mu=mu)
   match, score, n_ranges = -1, -np.inf, 0
   if max_frame >= 0 and state.low.n:
@@ -436,8 +439,9 @@ def query(params: DetectorParams, state: DetectorState, low, high, *, max_frame:
     if params.geometric:
       skipped = _unverifiable(params, state, image, match)
       if skipped is None:
-        orb = orb or OrbCache(params.geometry)
-        verified = geometry.verify_features(orb.of_image(image), orb.of_frame(state, match), params.geometry).verified
+        frame_features = frame_features or FrameFeatures(params.geometry)
+        verified = geometry.verify_features(frame_features.of_image(image), frame_features.of_frame(state, match),
+                                            params.geometry).verified
     if not (params.geometric_required and verified is False):
       detection = Detection(query=int(query_t), match=int(state.t.view[match]), score=score, verified=verified)
   return state, Lookup(match=match, score=score, n_ranges=n_ranges, detection=detection, verify_skipped=skipped)
@@ -484,7 +488,7 @@ def _unverifiable(params, state, image, match: int | None = None) -> str | None:
 
 
 def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, image, in_sequence: bool,
-                    orb: OrbCache, shifted_low=None, words=None, mu=None) -> tuple[DetectorState, Lookup]:
+                    frame_features: FrameFeatures, shifted_low=None, words=None, mu=None) -> tuple[DetectorState, Lookup]:
   """mode = sequence: the Data(L) row over every allowed frame, standardised (and fused with the
   word row, word_row.py, when the frame and the map have word vectors), sequence-matched over
   the last `sequence_length` queries, size-corrected; its top candidates verified. Candidates that could
@@ -519,22 +523,25 @@ def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, i
     k = min(params.verify_top_k, len(finite))
     top = finite[np.argpartition(-seq[finite], k - 1)[:k]]
     top = top[np.argsort(-seq[top], kind="stable")]
-    check = False
+    check_orb = False
     if params.geometric:
       skipped = _unverifiable(params, state, image)
-      check = skipped is None
-    query_features = None
+      check_orb = skipped is None
+    check_local = check_orb and in_sequence and params.local_weight > 0   # as lcd eval's stages (local_match.py)
+    bonus = params.verify_weight * check_orb + params.local_weight * check_local   # the most a check adds
     own = state.n_frames if in_sequence else None   # the index this frame will get
     for j in top.tolist():
       s, ok = float(seq[j]), None
-      if s + params.verify_weight <= score:
-        break   # sorted by s: neither this candidate nor a later one can beat the best, verified or not
-      if check and s + params.verify_weight >= params.threshold and state.images.view[j] is not None:
-        if query_features is None:   # kept for when this frame is a later query's candidate
-          query_features = orb.of_image(image, keep_as=own)
-        inliers = geometry.verify_features(query_features, orb.of_frame(state, j), params.geometry)
-        s += params.verify_weight * geometry.inlier_score(inliers.inliers, params.geometry)
-        ok = inliers.verified
+      if s + bonus <= score:
+        break   # sorted by s: neither this candidate nor a later one can beat the best, checked or not
+      if bonus and s + bonus >= params.threshold and state.images.view[j] is not None:
+        if check_orb:   # the query's features are kept for when this frame is a later query's candidate
+          inliers = geometry.verify_features(frame_features.of_image(image, keep_as=own), frame_features.of_frame(state, j), params.geometry)
+          s += params.verify_weight * geometry.inlier_score(inliers.inliers, params.geometry)
+          ok = inliers.verified
+        if check_local:
+          s += params.local_weight * local_match.score(frame_features.of_image(image, keep_as=own, kind="blocks"),
+                                                       frame_features.of_frame(state, j, kind="blocks"))
       if s > score:
         match, score, verified = j, s, ok
   detection = None
@@ -555,10 +562,10 @@ def _shift_searched(params, state, row_N, shifted_low_KxD, high, n_ok: int, mu=N
 
 
 def add(params: DetectorParams, state: DetectorState, low, high, t: int | None = None, image=None, *,
-        first_stage=None, orb: OrbCache | None = None, shifted_low=None, words=None) -> tuple[DetectorState, Lookup]:
+        first_stage=None, frame_features: FrameFeatures | None = None, shifted_low=None, words=None) -> tuple[DetectorState, Lookup]:
   """One frame of an in-sequence stream: query the frames older than the exclusion window, then insert it."""
   n = state.n_frames
   t = n if t is None else int(t)
   state, found = query(params, state, low, high, max_frame=n - params.exclude, query_t=t, image=image,
-                       first_stage=first_stage, orb=orb, shifted_low=shifted_low, words=words)
+                       first_stage=first_stage, frame_features=frame_features, shifted_low=shifted_low, words=words)
   return insert(params, state, low, high, t, image, words=words), found

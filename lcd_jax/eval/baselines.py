@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
-from lcd_jax import words
+from lcd_jax import local_match, words
 from lcd_jax.errors import LcdError, require
 
 DEFAULT_BASELINES = ("raw", "patchnorm", "hog", "seqslam")
@@ -288,39 +288,10 @@ class PatchNorm(Baseline):
 
 def hog(images: np.ndarray, orientations: int = 9, cell: int = 8, block: int = 2,
         eps: float = 1e-5) -> np.ndarray:
-  """HOG descriptors (N, F) like skimage.feature.hog(block_norm='L2-Hys'), vectorised.
-
-  Central-difference gradients ([-1, 0, 1], zero on the border), unsigned
-  orientation in [0, 180) hard-binned into `orientations` bins, magnitudes
-  averaged per cell x cell cell, blocks of block x block cells (stride one
-  cell) normalised with L2-Hys (L2, clip at 0.2, L2 again).
-  """
+  """HOG descriptors (N, F) like skimage.feature.hog(block_norm='L2-Hys'): every block of
+  `local_match.hog_blocks`, flattened."""
   x = np.asarray(images, np.float32)
-  n, h, w = x.shape
-  ch, cw = h // cell, w // cell
-  require(ch >= block and cw >= block, f"images of {h}x{w} are too small for {block}x{block} blocks of {cell}px cells")
-  g_row = np.zeros_like(x)
-  g_col = np.zeros_like(x)
-  g_row[:, 1:-1, :] = x[:, 2:, :] - x[:, :-2, :]
-  g_col[:, :, 1:-1] = x[:, :, 2:] - x[:, :, :-2]
-  mag = np.hypot(g_col, g_row)
-  ang = np.rad2deg(np.arctan2(g_row, g_col)) % 180.0
-  bins = np.minimum((ang * (orientations / 180.0)).astype(np.int64), orientations - 1)
-  mag = mag[:, :ch * cell, :cw * cell]
-  bins = bins[:, :ch * cell, :cw * cell]
-  hist = np.zeros((n, ch, cw, orientations), np.float32)
-  cell_r = (np.arange(ch * cell) // cell)[:, None]
-  cell_c = (np.arange(cw * cell) // cell)[None, :]
-  flat = ((np.arange(n)[:, None, None] * ch + cell_r) * cw + cell_c) * orientations + bins
-  hist = np.bincount(flat.ravel(), weights=mag.ravel(), minlength=n * ch * cw * orientations)
-  hist = (hist / (cell * cell)).reshape(n, ch, cw, orientations).astype(np.float32)
-  br, bc = ch - block + 1, cw - block + 1
-  blocks = np.stack([hist[:, r:r + br, c:c + bc] for r in range(block) for c in range(block)], axis=3)
-  blocks = blocks.reshape(n, br, bc, -1)  # per block: (cell_r, cell_c, orientation) order as skimage
-  out = blocks / np.sqrt(np.sum(blocks ** 2, axis=-1, keepdims=True) + eps ** 2)
-  out = np.minimum(out, 0.2)
-  out = out / np.sqrt(np.sum(out ** 2, axis=-1, keepdims=True) + eps ** 2)
-  return out.reshape(n, -1)
+  return local_match.hog_blocks(x, orientations, cell, block, eps).reshape(len(x), -1)
 
 
 @dataclasses.dataclass

@@ -11,7 +11,6 @@ Pair classification (the Siamese protocol):
 from __future__ import annotations
 
 import numpy as np
-import scipy.stats
 
 from lcd_jax.data.dataset import CROSS_TRAVERSAL, IN_SEQUENCE, Dataset
 from lcd_jax.errors import LcdError, require
@@ -186,9 +185,19 @@ def roc_auc(scores, labels) -> float:
   labels = np.asarray(labels, bool).reshape(-1)
   n_pos, n_neg = int(labels.sum()), int((~labels).sum())
   require(n_pos > 0 and n_neg > 0, f"ROC-AUC needs both positive and negative pairs (got {n_pos} / {n_neg})")
-  r = scipy.stats.rankdata(scores, method="average")  # tied scores share their mean rank
+  r = average_ranks(scores)
   u = r[labels].sum() - n_pos * (n_pos + 1) / 2.0
   return float(u / (n_pos * n_neg))
+
+
+def average_ranks(x_N: np.ndarray) -> np.ndarray:
+  """1-based ranks of x, tied values sharing their mean rank (scipy's rankdata "average", which
+  this replaces: importing scipy.stats costs every process 0.7 s)."""
+  order = np.argsort(x_N, kind="stable")
+  _, first, counts = np.unique(x_N[order], return_index=True, return_counts=True)
+  ranks = np.empty(len(x_N), np.float64)
+  ranks[order] = np.repeat(first + (counts + 1) / 2.0, counts)
+  return ranks
 
 
 def pair_metrics(scores, labels, threshold: float) -> dict:

@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from lcd_jax import geometry, io_utils
+from lcd_jax import geometry, io_utils, local_match
 from lcd_jax.data.dataset import IN_SEQUENCE, Dataset
 from lcd_jax.errors import require
 from lcd_jax.eval import baselines as baselines_lib
@@ -138,10 +138,12 @@ class Stages:
   """What runs after a method's similarity: shift search (`shift` steps each way, eval/shifts.py; 0 =
   off), sequence matching (length > 1), each query's scores corrected for the number of frames it
   searched (`sequence.size_corrected_rows`, as the online detector does), and geometric re-ranking
-  of each query's top `verify` candidates (0 = off)."""
+  of each query's top `verify` candidates (0 = off): ORB inliers x `verify_weight` and, on in-sequence
+  data, the local block check (local_match.py) x `local_weight`."""
   seq: int = 1
   verify: int = 0
   verify_weight: float = geometry.VERIFY_WEIGHT
+  local_weight: float = local_match.LOCAL_WEIGHT
   size_correction: bool = True
   shift: int = 0
 
@@ -189,8 +191,10 @@ def staged_result(S_MxN: np.ndarray, dataset: Dataset, stages: Stages, *, exclud
   if stages.verify > 0:
     ok, skipped = geometry.usable(dataset.image_size)
     if ok:
+      # The local block check counts within one sequence only, as in the detector (local_match.py).
       cand, score, _ = geometry.rerank(Z, baselines_lib.query_images(dataset), dataset.frames, k=stages.verify,
-                                       weight=stages.verify_weight, progress=verbose, verifier=verifier)
+                                       weight=stages.verify_weight, local_weight=stages.local_weight * in_seq,
+                                       progress=verbose, verifier=verifier)
       tol = (dataset.tolerance if tolerance is None else int(tolerance)) if in_seq else 0
       res = protocol.evaluate_candidates(cand, score, dataset.gt, in_sequence=in_seq, tolerance=tol)
       res.update(exclude=w or 0, tolerance=tol, candidates=cand, scores=score)
