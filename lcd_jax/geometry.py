@@ -2,12 +2,11 @@
 
 Two views of one place share many features that agree on one epipolar geometry; two
 look-alike places rarely do. Used by the detector (each reported loop) and by
-`lcd eval --verify K` (the top-K candidates of every query re-ranked by their inliers and by
-the local block check of local_match.py).
+`lcd eval --verify K` (the top-K candidates of every query re-ranked by their inliers and, within
+one sequence, by the local block check of local_match.py).
 
 Frames smaller than `min_source_height` carry too little detail for ORB (Nordland's
-64 x 32): `usable(shape)` says so and callers skip the ORB check with that reason (the local
-check still runs).
+64 x 32): `usable(shape)` says so and callers skip verification, the local check too, with that reason.
 """
 
 from __future__ import annotations
@@ -166,12 +165,13 @@ def inlier_score(inliers: int, params: GeometricParams = GeometricParams()) -> f
 
 
 def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *, k: int = 5,
-           weight: float = VERIFY_WEIGHT, local_weight: float = local_match.LOCAL_WEIGHT, params: GeometricParams = GeometricParams(), progress: bool = False,
+           weight: float = VERIFY_WEIGHT, local_weight: float = 0.0, params: GeometricParams = GeometricParams(), progress: bool = False,
            workers: int | None = None, verifier: Verifier | None = None):
   """Each query's top-k candidates of S (-inf = not allowed) re-scored by geometry.
 
   score = S[q, j] + weight * inlier_score(inliers(q, j)) + local_weight * local_match.score(q, j);
-  the best of the k is the query's candidate. S should be on a per-query standardised scale (`eval.sequence`),
+  the best of the k is the query's candidate (local_weight: the caller's, 0 across traversals,
+  local_match.LOCAL_WEIGHT within one sequence). S should be on a per-query standardised scale (`eval.sequence`),
   so that the weights mean the same for every descriptor. OpenCV releases the GIL, so the
   queries are checked on `workers` threads (default: one per core). verifier: the features and
   checked pairs of another ranking of the same frames, and its params (None: a new one).

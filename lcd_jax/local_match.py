@@ -70,13 +70,13 @@ def blocks_of(image_HxW: np.ndarray) -> np.ndarray:
 
 
 def score(a_RxCxD: np.ndarray, b_RxCxD: np.ndarray, radius: int = RADIUS) -> float:
-  """Share of a's blocks whose mutual best match in b lies at the displacement most such pairs share
-  (within `radius` blocks), in [0, 1]."""
+  """Share of a's blocks whose mutual best match in b lies within `radius` blocks of the displacement
+  most such pairs share, in [0, 1]. Flat blocks (all zero) match nothing."""
   rows, cols, d = a_RxCxD.shape
   require(b_RxCxD.shape == a_RxCxD.shape, f"local check: block grids differ, {a_RxCxD.shape} vs {b_RxCxD.shape}")
   sims = a_RxCxD.reshape(-1, d) @ b_RxCxD.reshape(-1, d).T
   best_b = sims.argmax(axis=1)
-  mutual = sims.argmax(axis=0)[best_b] == np.arange(len(best_b))
+  mutual = (sims.argmax(axis=0)[best_b] == np.arange(len(best_b))) & (sims.max(axis=1) > 0)
   if not mutual.any():
     return 0.0
   ya, xa = np.divmod(np.arange(len(best_b)), cols)

@@ -493,8 +493,9 @@ def seq_world():
 
 
 def test_sequence_mode_equals_offline_sequence_and_verification(encoder, seq_world):
-  """The online default pipeline (row, shift search, sequence, top-k ORB re-rank) picks the same
-  candidate with the same score as `lcd eval --shift 2 --seq 5 --verify 3` on the same descriptors."""
+  """The online default pipeline (row, shift search, sequence, top-k re-rank by ORB and the local block
+  check) picks the same candidate with the same score as `lcd eval --shift 2 --seq 5 --verify 3` on
+  the same descriptors."""
   from lcd_jax.detector.evaluate import process_sequence
   from lcd_jax.eval import runner
   from lcd_jax.eval.baselines import query_images
@@ -570,3 +571,30 @@ def test_sequence_mode_resumes_from_a_saved_map_identically(encoder, seq_world, 
   det.save(str(tmp_path / "map.npz"))
   resumed = load_map(str(tmp_path / "map.npz"), encoder)
   assert key(first + stream(resumed, 90, 160)) == key(expected)
+
+
+def test_the_local_block_check_is_off_across_traversals_online_and_offline(encoder, seq_world):
+  """Two traversals of ORB-sized frames: a local weight of 3 or 0 scores them alike, in the detector
+  and in `lcd eval`'s re-rank; within one sequence it moves the scores."""
+  import dataclasses
+  from lcd_jax.data.dataset import CROSS_TRAVERSAL
+  from lcd_jax.detector.evaluate import process_sequence
+  from lcd_jax.eval import runner
+  db, queries = seq_world.frames[:60], seq_world.frames[60:120]
+  runs = {}
+  for weight in (0.0, 3.0):
+    det = LoopDetector({"mode": "sequence", "center": "none", "exclude": 20, "sequence": 5, "verify_top_k": 3,
+                        "threshold": -1e9, "shift_steps": 0, "local_weight": weight}, encoder)
+    runs[weight] = (process_sequence(det, db, queries, progress=False), process_sequence(
+        LoopDetector(det.config, encoder), seq_world.frames, progress=False))
+  across, within = zip(*runs.values())
+  np.testing.assert_array_equal(across[0].raw_scores, across[1].raw_scores)
+  ok = np.isfinite(within[0].raw_scores)
+  assert np.abs(within[1].raw_scores[ok] - within[0].raw_scores[ok]).max() > 0.05
+  cross = dataclasses.replace(seq_world, protocol=CROSS_TRAVERSAL, frames=db, queries=queries, exclude=0,
+                              gt=np.eye(60, dtype=bool))
+  low_db, _ = encoder.many(db)
+  low_q, _ = encoder.many(queries)
+  rows = [runner.staged_result(low_q @ low_db.T, cross, runner.Stages(verify=3, local_weight=w), verbose=False)[0]
+          for w in (0.0, 3.0)]
+  np.testing.assert_array_equal(rows[0]["scores"], rows[1]["scores"])

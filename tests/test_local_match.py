@@ -7,7 +7,6 @@ import pytest
 
 from lcd_jax import local_match
 from lcd_jax.errors import LcdError
-from lcd_jax.eval import baselines
 
 
 def _scene(rng, h=96, w=336):
@@ -35,7 +34,7 @@ def test_a_shifted_darker_view_agrees_and_another_place_does_not():
 
 def test_flat_frames_match_nothing_and_grids_must_agree():
   flat = np.full((64, 128), 90, np.uint8)
-  assert _score(flat, flat) < 0.05   # no gradients: no block has a best match of its own
+  assert _score(flat, flat) == 0.0   # no gradients: no block has a match
   a = local_match.blocks_of(_scene(np.random.default_rng(1)))
   assert a.shape == (7, 15, 36)     # any frame is resized to SIZE (64 x 128): 7 x 15 blocks
   with pytest.raises(LcdError, match="grids differ"):
@@ -44,8 +43,9 @@ def test_flat_frames_match_nothing_and_grids_must_agree():
     local_match.blocks_of(np.zeros((4, 64, 128), np.uint8))
 
 
-def test_hog_blocks_are_the_hog_baselines_blocks():
+def test_hog_blocks_are_unit_norm_and_vote_for_the_edge_orientation():
   images = np.stack([_scene(np.random.default_rng(s), 64, 128) for s in range(3)])
-  blocks = local_match.hog_blocks(images)
-  np.testing.assert_allclose(baselines.hog(images), blocks.reshape(3, -1), rtol=1e-6)
-  np.testing.assert_allclose(np.linalg.norm(blocks, axis=-1), 1.0, rtol=1e-4)   # each block of unit norm
+  np.testing.assert_allclose(np.linalg.norm(local_match.hog_blocks(images), axis=-1), 1.0, rtol=1e-4)
+  stripes = np.tile((np.arange(128) // 4 % 2 * 200).astype(np.uint8), (64, 1))[None]   # vertical edges
+  blocks = local_match.hog_blocks(stripes)[0].reshape(7, 15, 4, 9)   # 2 x 2 cells of 9 orientation bins
+  assert np.all(blocks.sum(axis=(0, 1, 2)).argmax() == 0)   # horizontal gradients: the 0-20 degree bin

@@ -1,5 +1,5 @@
 """lcd eval --dataset SPEC [--workdir DIR] [--baselines raw,patchnorm,hog,seqslam,bow]
-[--exclude W] [--tolerance T] [--seq L] [--verify K] [--shift K] [--json OUT] [--timing-queries N]
+[--exclude W] [--tolerance T] [--seq L] [--verify K] [--local-weight W] [--shift K] [--json OUT] [--timing-queries N]
 
 Evaluates a trained model (--workdir) and/or classic baselines per PROTOCOL.md,
 prints a table and, with --json OUT, writes OUT plus OUT's stem + _pr.png
@@ -10,6 +10,7 @@ Without --workdir and --baselines it runs the default baselines
 
 from __future__ import annotations
 
+from lcd_jax import local_match
 from lcd_jax.eval.baselines import DEFAULT_BASELINES
 
 
@@ -32,8 +33,11 @@ def add_arguments(p):
                  help="also score every method after sequence matching over L queries (SeqSLAM-style; "
                       "causal and both directions in-sequence, centred across traversals; 1 = off)")
   p.add_argument("--verify", type=int, default=0, metavar="K",
-                 help="also re-rank each query's top K candidates by ORB + RANSAC inliers (0 = off; "
-                      "skipped, with the reason in the JSON, for frames under 48 pixels high)")
+                 help="also re-rank each query's top K candidates by ORB + RANSAC inliers and, in-sequence, the "
+                      "local block check (0 = off; skipped, with the reason in the JSON, for frames under 48 pixels high)")
+  p.add_argument("--local-weight", type=float, default=None, metavar="W",
+                 help="what a full local block score adds in --verify's re-rank (default %.1f; 0 = ORB alone)"
+                      % local_match.LOCAL_WEIGHT)
   p.add_argument("--shift", type=int, default=0, metavar="K",
                  help="also score every method with shift search: each query matched again slid sideways by up "
                       "to K steps of 1/16 of the width each way, the best kept less a penalty (the detector's "
@@ -78,10 +82,12 @@ def run(args) -> int:
   require(args.seq >= 1, f"--seq {args.seq}: the sequence length must be >= 1 (1 = off)")
   require(args.verify >= 0, f"--verify {args.verify}: the number of candidates must be >= 0 (0 = off)")
   require(args.shift >= 0, f"--shift {args.shift}: the number of steps must be >= 0 (0 = off)")
+  local_weight = local_match.LOCAL_WEIGHT if args.local_weight is None else args.local_weight
+  require(local_weight >= 0, f"--local-weight {local_weight}: use a weight >= 0 (0 = off)")
   report = runner.evaluate(dataset, methods, exclude=args.exclude, tolerance=args.tolerance,
                            timing_queries=args.timing_queries or None,
                            stages=runner.Stages(seq=args.seq, verify=args.verify, shift=args.shift,
-                                                size_correction=args.size_correction))
+                                                size_correction=args.size_correction, local_weight=local_weight))
   print(runner.format_table(report.summary))
   if args.json:
     for path in runner.write_outputs(report, dataset, args.json):

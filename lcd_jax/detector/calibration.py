@@ -1,14 +1,15 @@
 """The detector's threshold, calibrated on the model's own held-out data, and a ready detector.
 
 Scores of `mode = sequence` are in standard deviations of each query's row plus the inlier
-bonus, so one threshold nearly suits every model; the calibrated one is the `QUANTILE` of
+bonus (and, within one sequence, the local block bonus), so one threshold nearly suits every model; the calibrated one is the `QUANTILE` of
 the scores of false candidates (a wrong match, or any match of a query with no loop) on
 the validation splits of the datasets the model was trained on, which it has not seen.
 Frames too small to verify (Nordland's 64 x 32) never get the bonus, so they have a
 threshold of their own ("unverified" beside "verified"). Both are stored in
 `<workdir>/detector_calibration.json` with the settings they hold for; the file keeps the last
 `MAX_FITS` fits, one per settings (e.g. with and without sequence matching), so alternating
-between ordered and unordered data does not refit each time.
+between ordered and unordered data does not refit each time. Across traversals the local block
+check is off, so their threshold is a fit without it (`threshold_for(..., in_sequence=False)`).
 
 The word row's vocabulary (word_row.py) is learnt on the same training frames that centre the
 features, from the verification's ORB descriptors, and stored beside it in
@@ -120,6 +121,9 @@ def fit_threshold(model, config, *, quantile: float = QUANTILE, progress: bool =
     if counts[key] <= MAX_PARTS:
       kept.append(ds)
   parts = kept
+  if float(config.local_weight) > 0 and any(ds.protocol == IN_SEQUENCE for ds in parts):
+    # Verified parts across traversals never get the local bonus that this fit is for.
+    parts = [ds for ds in parts if ds.protocol == IN_SEQUENCE or _kind(config, ds.image_size) == "unverified"]
   cfg = config.copy_and_resolve_references()
   cfg.threshold = -1e9   # every candidate verified: the scores as they would be just above the threshold
   false_scores, names = {"verified": [], "unverified": []}, []
@@ -208,6 +212,8 @@ def make_detector(model, config, *, workdir: str | None = None, threshold: float
   sequence, with `threshold` or the model's calibrated one for frames of `image_size` (H, W) of an
   in-sequence stream or not. Returns (detector, threshold source)."""
   config = config.copy_and_resolve_references()
+  if not in_sequence:
+    config.local_weight = 0.0   # off across traversals: a saved map then says so, as its threshold does
   source = "config"
   encoder = FeatureEncoder(model)   # compiled once, for the calibration and the detector
   vocabulary = (vocabulary_for(workdir, model, config, image_size=image_size, progress=progress)

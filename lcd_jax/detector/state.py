@@ -491,9 +491,9 @@ def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, i
                     frame_features: FrameFeatures, shifted_low=None, words=None, mu=None) -> tuple[DetectorState, Lookup]:
   """mode = sequence: the Data(L) row over every allowed frame, standardised (and fused with the
   word row, word_row.py, when the frame and the map have word vectors), sequence-matched over
-  the last `sequence_length` queries, size-corrected; its top candidates verified. Candidates that could
-  not reach the threshold even with every feature an inlier are not verified (their score stays the
-  sequence score). mu: the mean the query is centred on (None: the map's)."""
+  the last `sequence_length` queries, size-corrected; its top candidates verified (ORB, and within one
+  sequence the local block check). Candidates that could not reach the threshold even with every
+  feature an inlier and a full local score are not verified (their score stays the sequence score). mu: the mean the query is centred on (None: the map's)."""
   n_ok = max_frame + 1 if (max_frame >= 0 and not state.pending) else 0
   if n_ok:
     low, _ = centred(params, state, low, high, mu)
