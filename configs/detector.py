@@ -28,6 +28,10 @@ Fields (all similarities are cosines of L2-normalised features, in [-1, 1]):
   mask, fill      none | motion | segmenter:WORKDIR; masked pixels filled with mean | inpaint
   motion.*        motion-mask knobs (ego-motion model, residual threshold, working scale, ...)
   geometric.*     ORB + RANSAC verification (enabled, required, n_features, ratio, ...)
+  verify_top_k, verify_weight
+                  mode sequence: candidates checked per query, and what a full inlier score adds (z-units)
+  local_weight    mode sequence, within one sequence: what a full local HOG-block score adds beside it
+                  (lcd_jax/local_match.py; 0 = off)
   shift_steps     mode sequence: each query also matched slid sideways by up to this many steps
                   of shift_fraction of the width, less shift_penalty x its row's spread a step (0 = off)
   words_weight    mode sequence: the ORB-word row's largest weight, given as the words agree with the model (0 = off)
