@@ -113,16 +113,18 @@ def verify_pair(image_a: np.ndarray, image_b: np.ndarray, params: GeometricParam
 
 
 class FeatureCache:
-  """ORB features of a frame array, computed once per frame on first use."""
+  """ORB features (or `describe(frame)`, e.g. local_match.blocks_of) of a frame array, computed once
+  per frame on first use."""
 
-  def __init__(self, frames_NxHxW: np.ndarray, params: GeometricParams = GeometricParams()):
+  def __init__(self, frames_NxHxW: np.ndarray, params: GeometricParams = GeometricParams(), describe=None):
     self.frames, self.params = frames_NxHxW, params
-    self._cache: dict[int, Features] = {}
+    self._describe = describe or (lambda frame: orb_features(frame, self.params))
+    self._cache: dict[int, object] = {}
 
-  def __getitem__(self, i: int) -> Features:
+  def __getitem__(self, i: int):
     i = int(i)
     if i not in self._cache:
-      self._cache[i] = orb_features(self.frames[i], self.params)
+      self._cache[i] = self._describe(self.frames[i])
     return self._cache[i]
 
 
@@ -135,8 +137,9 @@ class Verifier:
     self.params = params
     self.queries = FeatureCache(query_frames, params)
     self.db = self.queries if query_frames is db_frames else FeatureCache(db_frames, params)
-    self.query_blocks = local_match.BlockCache(query_frames)
-    self.db_blocks = self.query_blocks if query_frames is db_frames else local_match.BlockCache(db_frames)
+    blocks = lambda frames: FeatureCache(frames, describe=local_match.blocks_of)
+    self.query_blocks = blocks(query_frames)
+    self.db_blocks = self.query_blocks if query_frames is db_frames else blocks(db_frames)
     self._inliers: dict[tuple[int, int], int] = {}
     self._local: dict[tuple[int, int], float] = {}
 
@@ -165,14 +168,14 @@ def inlier_score(inliers: int, params: GeometricParams = GeometricParams()) -> f
 
 
 def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *, k: int = 5,
-           weight: float = VERIFY_WEIGHT, local_weight: float = 0.0, params: GeometricParams = GeometricParams(), progress: bool = False,
-           workers: int | None = None, verifier: Verifier | None = None):
+           weight: float = VERIFY_WEIGHT, local_weight: float = 0.0, params: GeometricParams = GeometricParams(),
+           progress: bool = False, workers: int | None = None, verifier: Verifier | None = None):
   """Each query's top-k candidates of S (-inf = not allowed) re-scored by geometry.
 
   score = S[q, j] + weight * inlier_score(inliers(q, j)) + local_weight * local_match.score(q, j);
   the best of the k is the query's candidate (local_weight: the caller's, 0 across traversals,
-  local_match.LOCAL_WEIGHT within one sequence). S should be on a per-query standardised scale (`eval.sequence`),
-  so that the weights mean the same for every descriptor. OpenCV releases the GIL, so the
+  local_match.LOCAL_WEIGHT within one sequence). S should be on a per-query standardised scale
+  (`eval.sequence`), so that the weights mean the same for every descriptor. OpenCV releases the GIL, so the
   queries are checked on `workers` threads (default: one per core). verifier: the features and
   checked pairs of another ranking of the same frames, and its params (None: a new one).
   Returns (candidates_M with -1 for none, scores_M, inliers_M of the chosen candidate).
@@ -204,7 +207,9 @@ def rerank(S_MxN: np.ndarray, query_frames: np.ndarray, db_frames: np.ndarray, *
   needed = np.unique(top[np.isfinite(top_s)])
   with ThreadPoolExecutor(workers) as pool:
     # Every frame's features first, each by one thread (then the checks only read the feature caches).
-    caches = [(verifier.db, verifier.queries)] + ([(verifier.db_blocks, verifier.query_blocks)] if local_weight else [])
+    caches = [(verifier.db, verifier.queries)]
+    if local_weight:
+      caches.append((verifier.db_blocks, verifier.query_blocks))
     for db, queries in caches:
       list(pool.map(lambda j: db[j], needed))
       if queries is not db:

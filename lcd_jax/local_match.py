@@ -87,16 +87,3 @@ def score(a_RxCxD: np.ndarray, b_RxCxD: np.ndarray, radius: int = RADIUS) -> flo
   agree = mutual & (np.abs(dy - (my - rows)) <= radius) & (np.abs(dx - (mx - cols)) <= radius)
   return float(agree.sum()) / len(best_b)
 
-
-class BlockCache:
-  """HOG blocks of a frame array, computed once per frame on first use."""
-
-  def __init__(self, frames_NxHxW: np.ndarray):
-    self.frames = frames_NxHxW
-    self._cache: dict[int, np.ndarray] = {}
-
-  def __getitem__(self, i: int) -> np.ndarray:
-    i = int(i)
-    if i not in self._cache:
-      self._cache[i] = blocks_of(self.frames[i])
-    return self._cache[i]

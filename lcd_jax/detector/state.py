@@ -394,9 +394,9 @@ def query(params: DetectorParams, state: DetectorState, low, high, *, max_frame:
 
   first_stage: the first search's (scores (1, k), ids (1, k)), already run by the caller's index
   (Data(H) in two_tier mode, Data(L) in single); None = searched here. frame_features: ORB features
-  and HOG blocks of stored frames (made here when None). shifted_low: (K, D) raw descriptors of the frame slid sideways, in
-  the order of `params.shift.offsets` (mode = sequence; None = no shift search). words: the frame's
-  word vector (mode = sequence; None = no word row)."""
+  and HOG blocks of stored frames (made here when None). shifted_low: (K, D) raw descriptors of the
+  frame slid sideways, in the order of `params.shift.offsets` (mode = sequence; None = no shift
+  search). words: the frame's word vector (mode = sequence; None = no word row)."""
   q = state.n_queries
   state = dataclasses.replace(state, n_queries=q + 1)
   if state.pending and max_frame >= 0:   # a query needs the map: the warm-up ends here
@@ -406,8 +406,8 @@ def query(params: DetectorParams, state: DetectorState, low, high, *, max_frame:
   mu = None if in_sequence else query_mean(params, state)
   if params.mode == "sequence":
     return _sequence_query(params, state, low, high, max_frame=max_frame, query_t=query_t, image=image,
-                           in_sequence=in_sequence, frame_features=frame_features or FrameFeatures(params.geometry), shifted_low=shifted_low,
-                           words=words, mu=mu)
+                           in_sequence=in_sequence, frame_features=frame_features or FrameFeatures(params.geometry),
+                           shifted_low=shifted_low, words=words, mu=mu)
   match, score, n_ranges = -1, -np.inf, 0
   if max_frame >= 0 and state.low.n:
     low, high = centred(params, state, low, high, mu)
@@ -488,12 +488,14 @@ def _unverifiable(params, state, image, match: int | None = None) -> str | None:
 
 
 def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, image, in_sequence: bool,
-                    frame_features: FrameFeatures, shifted_low=None, words=None, mu=None) -> tuple[DetectorState, Lookup]:
+                    frame_features: FrameFeatures, shifted_low=None, words=None,
+                    mu=None) -> tuple[DetectorState, Lookup]:
   """mode = sequence: the Data(L) row over every allowed frame, standardised (and fused with the
   word row, word_row.py, when the frame and the map have word vectors), sequence-matched over
   the last `sequence_length` queries, size-corrected; its top candidates verified (ORB, and within one
   sequence the local block check). Candidates that could not reach the threshold even with every
-  feature an inlier and a full local score are not verified (their score stays the sequence score). mu: the mean the query is centred on (None: the map's)."""
+  feature an inlier and a full local score are not verified (their score stays the sequence score).
+  mu: the mean the query is centred on (None: the map's)."""
   n_ok = max_frame + 1 if (max_frame >= 0 and not state.pending) else 0
   if n_ok:
     low, _ = centred(params, state, low, high, mu)
@@ -530,18 +532,20 @@ def _sequence_query(params, state, low, high, *, max_frame: int, query_t: int, i
     check_local = check_orb and in_sequence and params.local_weight > 0   # as lcd eval's stages (local_match.py)
     bonus = params.verify_weight * check_orb + params.local_weight * check_local   # the most a check adds
     own = state.n_frames if in_sequence else None   # the index this frame will get
+    mine = {}   # this frame's ORB features and blocks, kept for when it is a later query's candidate
     for j in top.tolist():
       s, ok = float(seq[j]), None
       if s + bonus <= score:
         break   # sorted by s: neither this candidate nor a later one can beat the best, checked or not
-      if bonus and s + bonus >= params.threshold and state.images.view[j] is not None:
-        if check_orb:   # the query's features are kept for when this frame is a later query's candidate
-          inliers = geometry.verify_features(frame_features.of_image(image, keep_as=own), frame_features.of_frame(state, j), params.geometry)
-          s += params.verify_weight * geometry.inlier_score(inliers.inliers, params.geometry)
-          ok = inliers.verified
+      if check_orb and s + bonus >= params.threshold and state.images.view[j] is not None:
+        if not mine:
+          mine = {kind: frame_features.of_image(image, keep_as=own, kind=kind)
+                  for kind in (("orb", "blocks") if check_local else ("orb",))}
+        inliers = geometry.verify_features(mine["orb"], frame_features.of_frame(state, j), params.geometry)
+        s += params.verify_weight * geometry.inlier_score(inliers.inliers, params.geometry)
+        ok = inliers.verified
         if check_local:
-          s += params.local_weight * local_match.score(frame_features.of_image(image, keep_as=own, kind="blocks"),
-                                                       frame_features.of_frame(state, j, kind="blocks"))
+          s += params.local_weight * local_match.score(mine["blocks"], frame_features.of_frame(state, j, kind="blocks"))
       if s > score:
         match, score, verified = j, s, ok
   detection = None
@@ -562,7 +566,8 @@ def _shift_searched(params, state, row_N, shifted_low_KxD, high, n_ok: int, mu=N
 
 
 def add(params: DetectorParams, state: DetectorState, low, high, t: int | None = None, image=None, *,
-        first_stage=None, frame_features: FrameFeatures | None = None, shifted_low=None, words=None) -> tuple[DetectorState, Lookup]:
+        first_stage=None, frame_features: FrameFeatures | None = None, shifted_low=None,
+        words=None) -> tuple[DetectorState, Lookup]:
   """One frame of an in-sequence stream: query the frames older than the exclusion window, then insert it."""
   n = state.n_frames
   t = n if t is None else int(t)

@@ -193,8 +193,8 @@ def staged_result(S_MxN: np.ndarray, dataset: Dataset, stages: Stages, *, exclud
     if ok:
       # The local block check counts within one sequence only, as in the detector (local_match.py).
       cand, score, _ = geometry.rerank(Z, baselines_lib.query_images(dataset), dataset.frames, k=stages.verify,
-                                       weight=stages.verify_weight, local_weight=stages.local_weight if in_seq else 0.0,
-                                       progress=verbose, verifier=verifier)
+                                       weight=stages.verify_weight, progress=verbose, verifier=verifier,
+                                       local_weight=stages.local_weight if in_seq else 0.0)
       tol = (dataset.tolerance if tolerance is None else int(tolerance)) if in_seq else 0
       res = protocol.evaluate_candidates(cand, score, dataset.gt, in_sequence=in_seq, tolerance=tol)
       res.update(exclude=w or 0, tolerance=tol, candidates=cand, scores=score)
